@@ -1,0 +1,3 @@
+defaults:
+  - /schema/critic@_here_: exact
+  - _self_

@@ -1,0 +1,6 @@
+defaults:
+  - /schema/critic@_here_: lstd
+  - _self_
+
+lam: 0.9
+ridge: 1.0e-3

@@ -1,0 +1,9 @@
+defaults:
+  - evaluate_schema
+  - _self_
+
+hydra:
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

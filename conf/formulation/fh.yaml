@@ -1,0 +1,3 @@
+defaults:
+  - /schema/formulation@_here_: fh
+  - _self_

@@ -1,0 +1,23 @@
+# Primary training config. Groups mirror the package's layers:
+#   problem (what the world is) -> formulation -> policy -> critic -> algo
+# A problem may switch the other groups' defaults (problem=pendulum picks algo=nmdp_reinforce),
+# so it comes last; what you put on the command line still wins.
+defaults:
+  - train_schema
+  - formulation: fe
+  - policy: table
+  - critic: lstd
+  - algo: actor_critic
+  - problem: grid
+  - _self_
+
+seed: 0
+
+hydra:
+  run:
+    dir: outputs/train/${problem.name}-${formulation.name}-${algo.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

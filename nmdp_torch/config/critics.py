@@ -1,0 +1,55 @@
+"""Schemas for ``conf/critic``: how the state value v of the current policy is obtained."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import List
+
+from .policies import Activation
+
+
+class LinearFeatures(str, Enum):
+    one_hot = "one_hot"   # exact representation on tables
+    problem = "problem"   # the problem's own state features (plus a constant)
+
+
+@dataclass
+class ExactCriticConfig:
+    """Exact v and visitation μ by sparse linear solves (tabular problems only)."""
+    name: str = "exact"
+
+
+@dataclass
+class LSTDCriticConfig:
+    """LSTD(λ) with linear features and a ridge (MATH.md §6)."""
+    name: str = "lstd"
+    lam: float = 0.9
+    ridge: float = 1e-3
+    features: LinearFeatures = LinearFeatures.one_hot
+
+
+@dataclass
+class TDCriticConfig:
+    """Neural value function fitted to TD(λ) targets."""
+    name: str = "td"
+    lam: float = 0.9
+    hidden: List[int] = field(default_factory=lambda: [64, 64])
+    activation: Activation = Activation.tanh
+    lr: float = 3e-3
+    epochs: int = 20                      # passes over each batch, targets recomputed per pass
+    minibatch: int = 4096
+
+
+@dataclass
+class NoCriticConfig:
+    """Finite-horizon algorithms use whole-trajectory costs and no critic."""
+    name: str = "none"
+
+
+SCHEMAS = {
+    "exact": ExactCriticConfig,
+    "lstd": LSTDCriticConfig,
+    "td": TDCriticConfig,
+    "none": NoCriticConfig,
+}

@@ -1,0 +1,57 @@
+"""Monitoring: TensorBoard scalars plus a short progress line on the console."""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+
+
+def fmt(v: float) -> str:
+    if isinstance(v, int) or (isinstance(v, float) and v.is_integer() and abs(v) < 1e7):
+        return str(int(v))
+    return f"{v:.4g}" if 1e-3 <= abs(v) < 1e5 else f"{v:.3e}"
+
+
+class RunLogger:
+    """Writes scalars to ``<run_dir>/tensorboard`` and prints progress every ``log_every`` steps."""
+
+    def __init__(self, run_dir: str, *, enabled: bool = True, log_every: int = 10,
+                 progress: bool = True, keys: tuple[str, ...] = ()):
+        self.dir = os.path.join(run_dir, "tensorboard")
+        self.enabled = enabled
+        self.log_every = max(1, int(log_every))
+        self.progress = progress and enabled
+        self.keys = keys
+        self._writer = None
+        self._t0 = time.perf_counter()
+
+    @property
+    def writer(self):
+        if self._writer is None and self.enabled:
+            from torch.utils.tensorboard import SummaryWriter
+            self._writer = SummaryWriter(self.dir)
+        return self._writer
+
+    def log(self, scalars: dict[str, float], step: int, total: int | None = None) -> None:
+        if not self.enabled:
+            return
+        for k, v in scalars.items():
+            if v is not None and not (isinstance(v, float) and math.isnan(v)):
+                self.writer.add_scalar(k, float(v), step)
+        if self.progress and (step % self.log_every == 0 or step == total or step == 1):
+            shown = [k for k in self.keys if k in scalars] or list(scalars)[:5]
+            body = "  ".join(f"{k}={fmt(scalars[k])}" for k in shown if scalars[k] is not None)
+            head = f"[{step}/{total}]" if total else f"[{step}]"
+            print(f"{head} {body}", file=sys.stderr, flush=True)
+
+    def text(self, tag: str, text: str) -> None:
+        if self.enabled:
+            self.writer.add_text(tag, text)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.flush()
+            self._writer.close()
+            self._writer = None

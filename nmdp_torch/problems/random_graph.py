@@ -1,0 +1,38 @@
+"""Random sparse graphs: each state has a self-loop, a ring edge and ``degree`` random successors.
+
+The ring edge x -> x+1 makes the passive chain irreducible (so average cost is well
+posed) and, in first exit, lets every state reach a terminal state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .tabular import TabularProblem, make_problem
+
+
+def random_graph(n: int = 100, degree: int = 4, *, seed: int = 0, num_terminal: int = 3,
+                 cost_low: float = 0.2, cost_high: float = 1.0, terminal_cost: float = 0.0,
+                 formulation: str = "fe", num_features: int = 8, cost_type: str = "lmdp") -> TabularProblem:
+    rng = np.random.default_rng(seed)
+    src = np.repeat(np.arange(n), degree + 2)
+    dst = np.concatenate([np.arange(n)[:, None], ((np.arange(n) + 1) % n)[:, None],
+                          rng.integers(0, n, size=(n, degree))], axis=1).ravel()
+    w = rng.uniform(0.2, 1.0, size=src.size)
+    P = sp.csr_matrix((w, (src, dst)), shape=(n, n))  # duplicates are summed
+    terminal = np.zeros(n, dtype=bool)
+    if formulation == "fe":
+        terminal[rng.choice(n, size=min(num_terminal, n - 1), replace=False)] = True
+        P = P.tolil()
+        for t in np.flatnonzero(terminal):
+            P.rows[t], P.data[t] = [int(t)], [1.0]
+        P = P.tocsr()
+    P = sp.diags(1.0 / np.asarray(P.sum(axis=1)).ravel()) @ P
+    q = rng.uniform(cost_low, cost_high, size=n)
+    q[terminal] = terminal_cost
+    mu0 = (~terminal).astype(np.float64)
+    mu0 /= mu0.sum()
+    features = rng.standard_normal((n, num_features))
+    return make_problem(P, q, mu0, terminal, cost_type=cost_type, features=features,
+                        name=f"random_graph{n}")

@@ -1,0 +1,34 @@
+"""Trainers: one family per module, picked by ``cfg.algo.name``.
+
+Imports are lazy (module paths below) so that, say, a tabular run never imports MuJoCo.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from omegaconf import DictConfig
+
+from ..errors import ConfigError
+from .base import Trainer
+
+#: algo name -> "module:Class"
+TRAINERS = {
+    "actor_critic": "nmdp_torch.trainers.actor_critic:ActorCriticTrainer",
+}
+
+
+def trainer_class(algo: str) -> type[Trainer]:
+    if algo not in TRAINERS:
+        raise ConfigError(f"algo={algo!r} has no trainer (known: {', '.join(sorted(TRAINERS))})")
+    module, cls = TRAINERS[algo].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def build_trainer(cfg: DictConfig, run_dir: str) -> Trainer:
+    cls = trainer_class(cfg.algo.name)
+    problem = cfg.problem.name
+    if cls.problems and problem not in cls.problems:
+        raise ConfigError(f"algo={cfg.algo.name} does not train problem={problem} "
+                          f"(it trains: {', '.join(cls.problems)})")
+    return cls(cfg, run_dir)

@@ -1,0 +1,152 @@
+"""The trainer template every algorithm family fills in (Stable-Baselines3 style).
+
+A family subclasses :class:`Trainer`, builds its pieces in ``__init__`` and writes:
+
+* ``train_step(iteration) -> dict``: one iteration of the algorithm, the part a reader
+  wants to see, returning the scalars to log;
+* ``final_metrics() -> dict``: what ``metrics.json`` reports beyond the common keys;
+* ``state_dict()`` / ``load_state_dict()``: everything a resumed run needs;
+* ``evaluate(cfg, out_dir) -> dict``: what ``evaluate.py`` reports and draws.
+
+The template owns the loop: progress lines, TensorBoard, atomic checkpoints at an
+interval and at the end, the NaN guard (stop with a clear message, keep the last good
+checkpoint), early stopping, and ``metrics.json``. Randomness inside ``train_step`` must
+come from ``seeding.generator(cfg.seed, stream, rank, iteration)``, so that a resumed run
+repeats the uninterrupted one exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .. import distributed
+from ..checkpoint import save_checkpoint, write_json
+from ..errors import NonFiniteError
+from ..logger import RunLogger
+
+
+class Trainer:
+    #: problem names (cfg.problem.name) this family can train on
+    problems: tuple[str, ...] = ()
+    #: scalars shown on the console progress line
+    progress_keys: tuple[str, ...] = ()
+
+    def __init__(self, cfg: DictConfig, run_dir: str):
+        self.cfg = cfg
+        self.run_dir = run_dir
+        self.iteration = 0          # iterations completed
+        self.samples = 0            # environment transitions used so far (this worker)
+        self.wall_time_s = 0.0      # training time before this process (resume)
+        self.overrides: list[str] = []
+        self.rank, self.world_size = distributed.world()
+
+    # ------------------------------------------------------------ to implement
+    def train_step(self, iteration: int) -> dict[str, float]:
+        raise NotImplementedError
+
+    def final_metrics(self) -> dict[str, Any]:
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def evaluate(self, eval_cfg: DictConfig, out_dir: str) -> dict[str, Any]:
+        raise NotImplementedError(f"{type(self).__name__} has no evaluate()")
+
+    def parameters(self) -> list[torch.Tensor]:
+        """Parameters checked for NaN after every step."""
+        return []
+
+    def should_stop(self, scalars: dict[str, float]) -> bool:
+        return False
+
+    @property
+    def total_iterations(self) -> int:
+        return int(self.cfg.algo.iterations)
+
+    # ------------------------------------------------------------ the loop
+    @property
+    def checkpoint_path(self) -> str:
+        return os.path.join(self.run_dir, "checkpoint.pt")
+
+    def save(self) -> None:
+        if self.rank != 0:
+            return
+        save_checkpoint(self.checkpoint_path, {
+            "iteration": self.iteration, "samples": self.samples,
+            "wall_time_s": self.wall_time_s + self._elapsed(),
+            "config": OmegaConf.to_yaml(self.cfg, resolve=True), "overrides": list(self.overrides),
+            "state": self.state_dict(), "torch_rng": torch.get_rng_state(),
+        })
+
+    def restore(self, ckpt: dict[str, Any]) -> None:
+        self.load_state_dict(ckpt["state"])
+        self.iteration = int(ckpt["iteration"])
+        self.samples = int(ckpt["samples"])
+        self.wall_time_s = float(ckpt["wall_time_s"])
+        torch.set_rng_state(ckpt["torch_rng"])
+
+    def _elapsed(self) -> float:
+        return time.perf_counter() - self._t0 if hasattr(self, "_t0") else 0.0
+
+    def fit(self) -> dict[str, Any]:
+        cfg = self.cfg
+        logger = RunLogger(self.run_dir, enabled=self.rank == 0, log_every=cfg.log_every,
+                           progress=cfg.progress, keys=self.progress_keys)
+        self._t0 = time.perf_counter()
+        total = self.total_iterations
+        try:
+            while self.iteration < total:
+                it = self.iteration
+                scalars = self.train_step(it)
+                self._check_finite(it, scalars)
+                self.iteration = it + 1
+                scalars = {**scalars, "samples": float(self.samples),
+                           "wall_time_s": self.wall_time_s + self._elapsed()}
+                logger.log(scalars, self.iteration, total)
+                stop = self.should_stop(scalars)
+                if self.iteration % max(1, cfg.checkpoint_every) == 0 and not stop:
+                    self.save()
+                if stop:
+                    break
+            self.save()
+            metrics = {**self.final_metrics(), "iterations": self.iteration,
+                       "samples": self.samples * self.world_size,
+                       "wall_time_s": self.wall_time_s + self._elapsed()}
+            if self.rank == 0:
+                write_json(os.path.join(self.run_dir, "metrics.json"), metrics)
+            return metrics
+        finally:
+            logger.close()
+
+    def _check_finite(self, it: int, scalars: dict[str, float]) -> None:
+        bad = [k for k, v in scalars.items() if isinstance(v, float) and not math.isfinite(v)]
+        bad += [f"parameter {i}" for i, p in enumerate(self.parameters()) if not torch.isfinite(p).all()]
+        if bad:
+            where = self.checkpoint_path if os.path.exists(self.checkpoint_path) else "none written yet"
+            raise NonFiniteError(f"iteration {it + 1}: non-finite {', '.join(bad)}; stopped. "
+                                 f"Last good checkpoint: {where}")
+
+
+def report(trainer: Trainer, metrics: dict[str, Any]) -> None:
+    """Tell the user where everything went."""
+    if trainer.rank != 0:
+        return
+    d = trainer.run_dir
+    keys = [k for k in ("objective", "optimum", "relative_gap", "noiseless_cost") if k in metrics]
+    summary = "  ".join(f"{k}={metrics[k]:.6g}" if isinstance(metrics[k], float) else f"{k}={metrics[k]}"
+                        for k in keys)
+    print(f"done: {summary}", file=sys.stderr)
+    print(f"tensorboard: tensorboard --logdir {os.path.join(d, 'tensorboard')}", file=sys.stderr)
+    print(f"checkpoint:  {trainer.checkpoint_path}", file=sys.stderr)
+    print(f"metrics:     {os.path.join(d, 'metrics.json')}", file=sys.stderr)

@@ -1,0 +1,28 @@
+#!/usr/bin/env python
+"""Train a policy.
+
+    python train.py                                   # 10x10 grid world, first exit, LSTD critic
+    python train.py problem=random_graph formulation=ihd critic=exact
+    python train.py problem=lmdp_file problem.path=my.npz formulation=ih
+    python train.py resume=outputs/.../checkpoint.pt algo.iterations=300
+
+Config groups (conf/): problem, formulation, policy, critic, algo. ``--help`` lists them.
+Each run writes TensorBoard logs, checkpoint.pt and metrics.json to its Hydra output dir.
+"""
+
+import hydra
+
+from nmdp_torch import config
+
+config.register()
+
+
+@hydra.main(config_path="conf", config_name="train", version_base=None)
+def main(cfg):
+    from nmdp_torch.cli import run_train
+
+    run_train(cfg)
+
+
+if __name__ == "__main__":
+    main()
