@@ -1,0 +1,1 @@
+"""Policy-gradient estimators, each theorem in one named function (see MATH.md)."""
