@@ -13,10 +13,10 @@ class Estimator(str, Enum):
 
 
 class Optimizer(str, Enum):
-    auto = "auto"     # lbfgs with critic=exact (deterministic gradients), adam otherwise
+    natural = "natural"  # natural gradient F⁻¹g (closed form on tables), line search with critic=exact
     adam = "adam"
     sgd = "sgd"
-    lbfgs = "lbfgs"
+    lbfgs = "lbfgs"      # strong-Wolfe L-BFGS on the exact J (critic=exact only)
 
 
 @dataclass
@@ -24,12 +24,14 @@ class ActorCriticConfig:
     """Infinite-horizon actor-critic: rollouts -> critic -> Theorem 5–8 gradient -> step."""
     name: str = "actor_critic"
     estimator: Estimator = Estimator.theorem8
-    optimizer: Optimizer = Optimizer.auto
-    lr: float = 0.5
+    optimizer: Optimizer = Optimizer.natural
+    lr: float = 0.5                # step size (natural: fraction of the natural step; ignored
+                                   # with critic=exact, which line-searches the exact J)
     iterations: int = 150
     num_trajectories: int = 64     # rollouts per iteration (per worker under torchrun)
     horizon: int = 200             # max steps per rollout (FE truncates, IHD: γ^horizon is the bias)
     burn_in: int = 50              # IH: steps discarded before visits count as stationary
+    max_kl: Optional[float] = 0.1   # trust region for sampled steps: mean KL(Π_old‖Π_new) per visited state
     weight_decay: float = 0.0      # L2 penalty on θ; needed for NMDP costs (see README)
     grad_clip: Optional[float] = None
     eval_every: int = 1            # iterations between exact evaluations (tabular)

@@ -24,9 +24,10 @@ class ExactCriticConfig:
 class LSTDCriticConfig:
     """LSTD(λ) with linear features and a ridge (MATH.md §6)."""
     name: str = "lstd"
-    lam: float = 0.9
+    lam: float = 0.5
     ridge: float = 1e-3
     features: LinearFeatures = LinearFeatures.one_hot
+    memory: float = 0.9                   # forgetting factor for A, b across iterations (0: this batch)
 
 
 @dataclass

@@ -14,6 +14,7 @@ Conventions (``../shared/MATH.md`` §1–2):
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -72,6 +73,15 @@ class TabularProblem:
     def edge_row(self) -> torch.Tensor:
         """Source state of every CSR edge (nnz,)."""
         return torch.repeat_interleave(torch.arange(self.n), self.degree)
+
+    @cached_property
+    def edge_key(self) -> torch.Tensor:
+        """row * n + col of every edge: sorted, since CSR columns are sorted within rows."""
+        return self.edge_row * self.n + self.indices
+
+    def edge_index(self, x: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+        """CSR edge id of each transition x -> x' (which must be an edge of P0)."""
+        return torch.searchsorted(self.edge_key, x * self.n + x_next)
 
     @property
     def nnz(self) -> int:
@@ -240,9 +250,12 @@ def make_problem(P0: sp.spmatrix, q, mu0, terminal, *, cost_type: str = "lmdp", 
     P = sp.csr_matrix(P0, dtype=np.float64)
     P.sum_duplicates()
     P.sort_indices()
-    P0t = torch.sparse_csr_tensor(torch.from_numpy(P.indptr.astype(np.int64)),
-                                  torch.from_numpy(P.indices.astype(np.int64)),
-                                  torch.from_numpy(P.data), size=P.shape, dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        P0t = torch.sparse_csr_tensor(torch.from_numpy(P.indptr.astype(np.int64)),
+                                      torch.from_numpy(P.indices.astype(np.int64)),
+                                      torch.from_numpy(P.data), size=P.shape, dtype=torch.float64,
+                                      check_invariants=False)
     as64 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))
     return TabularProblem(P0=P0t, q=as64(q), mu0=as64(mu0),
                           terminal=torch.as_tensor(np.asarray(terminal, dtype=bool)),

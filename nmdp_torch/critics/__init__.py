@@ -1,0 +1,49 @@
+"""Critics: the state value of the current policy (exact, LSTD(λ), neural TD(λ))."""
+
+from __future__ import annotations
+
+import torch
+from omegaconf import DictConfig
+
+from ..config import value
+from ..errors import ConfigError
+from ..policies.tilted import LookupFeatures, mlp
+from ..problems.tabular import TabularProblem
+from ..seeding import generator
+from .base import Critic, CriticBatch
+from .exact import ExactCritic
+from .lstd import LSTDCritic
+from .td import TDCritic
+
+__all__ = ["Critic", "CriticBatch", "ExactCritic", "LSTDCritic", "TDCritic", "build_tabular_critic",
+           "linear_features"]
+
+
+def linear_features(problem: TabularProblem, kind: str) -> torch.Tensor:
+    if kind == "one_hot":
+        return torch.eye(problem.n, dtype=torch.float64)
+    if problem.features is None:
+        raise ConfigError("critic.features=problem needs state features; this problem has none")
+    return torch.cat([problem.features, torch.ones(problem.n, 1, dtype=torch.float64)], 1)
+
+
+def build_tabular_critic(cfg: DictConfig, problem: TabularProblem, formulation: str,
+                         gamma: float | None, seed: int) -> Critic:
+    name = cfg.name
+    if name == "exact":
+        return ExactCritic(problem, formulation, gamma)
+    if name == "lstd":
+        if value(cfg.features) == "one_hot" and problem.n > 5000:
+            raise ConfigError(f"critic=lstd with one-hot features on {problem.n} states needs an "
+                              f"n×n matrix; use critic=exact, critic=td or critic.features=problem")
+        return LSTDCritic(linear_features(problem, value(cfg.features)), formulation, gamma,
+                          lam=cfg.lam, ridge=cfg.ridge, memory=cfg.memory)
+    if name == "td":
+        if problem.features is None:
+            raise ConfigError("critic=td needs state features; this problem has none")
+        torch.manual_seed(seed)
+        net = mlp(problem.features.shape[1], list(cfg.hidden), 1, value(cfg.activation))
+        return TDCritic(net, LookupFeatures(problem.features), formulation, gamma, lam=cfg.lam,
+                        lr=cfg.lr, epochs=cfg.epochs, minibatch=cfg.minibatch,
+                        generator=generator(seed, "critic"))
+    raise ConfigError(f"critic={name} does not apply to tabular problems (exact, lstd, td)")

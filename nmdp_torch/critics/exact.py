@@ -1,0 +1,27 @@
+"""The exact critic: v and μ of the current policy by sparse linear solves (tabular only)."""
+
+from __future__ import annotations
+
+import torch
+
+from ..exact.evaluation import PolicyEvaluation, evaluate_policy
+from ..problems.tabular import TabularProblem
+from .base import Critic
+
+
+class ExactCritic(Critic):
+    exact = True
+
+    def __init__(self, problem: TabularProblem, formulation: str, gamma: float | None):
+        super().__init__(formulation, gamma)
+        self.problem, self.gamma_ihd = problem, gamma
+        self.evaluation: PolicyEvaluation | None = None
+
+    def evaluate(self, log_pi: torch.Tensor) -> PolicyEvaluation:
+        self.evaluation = evaluate_policy(self.problem, log_pi, self.formulation, self.gamma_ihd)
+        if self.evaluation.rho is not None:
+            self.rho = self.evaluation.rho
+        return self.evaluation
+
+    def values(self, states: torch.Tensor) -> torch.Tensor:
+        return self.evaluation.v[states]

@@ -1,0 +1,102 @@
+"""LSTD(λ) with linear features and a ridge (Boyan 2002; MATH.md §6).
+
+    A = Σ_t e_t (φ(x_t) − ḡ φ(x_{t+1}))ᵀ,  b = Σ_t e_t c_t,  e_t = ḡλ e_{t−1} + φ(x_t),
+    w = (A/N + τI)⁻¹ (b/N + τ w_prev),     v(x) = φ(x)ᵀ w
+
+* First exit: at an arrival in 𝒯, φ(x_{t+1}) is replaced by 0 and the terminal value is
+  added to c_t; traces end with the episode.
+* Average cost: the average cost ρ is solved *jointly* with w (LSTD for average cost),
+  from e_t (φ_tᵀw + ρ − φ_{t+1}ᵀw − c_t) summed to zero, with the free constant fixed by
+  ψᵀw = 0 (ψ the mean feature over stationary visits). A ρ taken from the sample mean
+  instead is inconsistent with rollouts that start away from stationarity, and that
+  inconsistency lands in v.
+* The ridge pulls toward the previous fit rather than toward 0, so a state that this
+  batch never visited keeps its last estimate.
+* With ``memory`` β > 0 the statistics are running sums, β × the previous ones plus this
+  batch's (the policy moves slowly, so older transitions are nearly on-policy; β = 0 is
+  textbook LSTD on this batch alone).
+* Under ``torchrun`` the statistics are summed over workers, so every rank fits the same critic.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .. import distributed
+from .base import Critic, CriticBatch
+
+MAX_FEATURES = 5000
+
+
+class LSTDCritic(Critic):
+    def __init__(self, features: torch.Tensor, formulation: str, gamma: float | None,
+                 lam: float = 0.9, ridge: float = 1e-3, memory: float = 0.0):
+        """``features``: (n, d) table of φ(x) for every tabular state."""
+        super().__init__(formulation, gamma)
+        if features.shape[1] > MAX_FEATURES:
+            raise ValueError(f"LSTD with {features.shape[1]} features needs a dense {features.shape[1]}² "
+                             f"matrix; use critic=td or critic=exact (or fewer features)")
+        self.phi = features.to(torch.float64)
+        self.lam, self.ridge, self.memory = float(lam), float(ridge), float(memory)
+        d = self.phi.shape[1]
+        self.w = torch.zeros(d, dtype=torch.float64)
+        zeros = lambda *s: torch.zeros(*s, dtype=torch.float64)
+        # Running statistics A, b, z = Σ e_t, ψ-sums and counts.
+        self.stats = {"A": zeros(d, d), "b": zeros(d), "z": zeros(d), "psi": zeros(d),
+                      "N": zeros(1), "Ns": zeros(1)}
+
+    def batch_statistics(self, batch: CriticBatch) -> dict[str, torch.Tensor]:
+        g, lam = self.gamma, self.lam
+        d = self.phi.shape[1]
+        A = torch.zeros(d, d, dtype=torch.float64)
+        b = torch.zeros(d, dtype=torch.float64)
+        z = torch.zeros(d, dtype=torch.float64)
+        B, L = batch.active.shape
+        e = torch.zeros(B, d, dtype=torch.float64)
+        for t in range(L):
+            act = batch.active[:, t]
+            if not bool(act.any()):
+                break
+            phi_t = self.phi[batch.states[:, t]] * act[:, None]
+            exit_ = batch.terminal_next[:, t]
+            phi_next = self.phi[batch.states[:, t + 1]] * (act & ~exit_)[:, None]
+            c = (batch.cost[:, t] + g * torch.where(exit_, batch.terminal_value[:, t], 0.0)) * act
+            e = (g * lam) * e * act[:, None] + phi_t
+            A += e.T @ (phi_t - g * phi_next)
+            b += e.T @ c
+            z += e.sum(0)
+            e = e * (act & ~exit_)[:, None]       # traces end with the episode
+        stationary = batch.states[:, :-1][batch.stationary & batch.active]
+        return {"A": A, "b": b, "z": z, "psi": self.phi[stationary].sum(0),
+                "N": torch.tensor([float(batch.num)], dtype=torch.float64),
+                "Ns": torch.tensor([float(stationary.numel())], dtype=torch.float64)}
+
+    def fit(self, batch: CriticBatch) -> dict[str, float]:
+        new = self.batch_statistics(batch)
+        for t in new.values():
+            distributed.all_reduce_sum(t)
+        self.stats = {k: self.memory * self.stats[k] + new[k] for k in new}
+        S = self.stats
+        N = max(float(S["N"]), 1.0)
+        d = self.phi.shape[1]
+        A = S["A"] / N + self.ridge * torch.eye(d, dtype=torch.float64)
+        rhs = S["b"] / N + self.ridge * self.w
+        if self.formulation != "ih":
+            self.w = torch.linalg.solve(A, rhs)
+            return {}
+        psi = S["psi"] / max(float(S["Ns"]), 1.0)
+        M = torch.zeros(d + 1, d + 1, dtype=torch.float64)
+        M[:d, :d], M[:d, d], M[d, :d] = A, S["z"] / N, psi
+        sol = torch.linalg.solve(M, torch.cat([rhs, rhs.new_zeros(1)]))
+        self.w, self.rho = sol[:d], float(sol[d])
+        return {"critic_rho": self.rho}
+
+    def values(self, states: torch.Tensor) -> torch.Tensor:
+        return self.phi[states] @ self.w
+
+    def state_dict(self) -> dict:
+        return {"w": self.w, "rho": self.rho, **{f"stat_{k}": v for k, v in self.stats.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.w, self.rho = state["w"], float(state["rho"])
+        self.stats = {k[5:]: v for k, v in state.items() if k.startswith("stat_")}

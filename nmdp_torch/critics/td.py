@@ -1,0 +1,91 @@
+"""A neural critic fitted to TD(λ) targets (MATH.md §6).
+
+Each fit recomputes λ-returns with the current network (targets held fixed within a
+pass) and regresses v_ψ(x_t) on them:
+
+    G_t = c_t − ρ + ḡ [ (1 − λ) v(x_{t+1}) + λ G_{t+1} ],   G at an exit = terminal value,
+    G after the last step = v(x_L) (bootstrap at truncation).
+
+IH subtracts the batch average cost ρ and fixes the constant so that the visited states
+average to zero. Gradients are averaged across ``torchrun`` workers.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import nn
+
+from .. import distributed
+from .base import Critic, CriticBatch
+
+
+class TDCritic(Critic):
+    def __init__(self, net: nn.Module, featurize: Callable[[torch.Tensor], torch.Tensor],
+                 formulation: str, gamma: float | None, lam: float = 0.9, lr: float = 3e-3,
+                 epochs: int = 20, minibatch: int = 4096, generator: torch.Generator | None = None):
+        super().__init__(formulation, gamma)
+        self.net, self.featurize = net, featurize
+        self.lam, self.epochs, self.minibatch = float(lam), int(epochs), int(minibatch)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.offset = 0.0
+        self.generator = generator
+
+    def _v(self, states: torch.Tensor) -> torch.Tensor:
+        return self.net(self.featurize(states)).squeeze(-1)
+
+    def values(self, states: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self._v(states) - self.offset
+
+    @torch.no_grad()
+    def lambda_returns(self, batch: CriticBatch) -> torch.Tensor:
+        g, lam = self.gamma, self.lam
+        v_next = self._v(batch.states[:, 1:])
+        v_next = torch.where(batch.terminal_next, batch.terminal_value, v_next)
+        B, L = batch.active.shape
+        G = torch.zeros(B, L, dtype=v_next.dtype)
+        nxt = v_next[:, -1] if L else None
+        for t in reversed(range(L)):
+            # G_{t+1} is only used where x_{t+1} is live: exits take the terminal value.
+            boot = torch.where(batch.terminal_next[:, t], v_next[:, t], (1 - lam) * v_next[:, t] + lam * nxt)
+            G[:, t] = batch.cost[:, t] - self.rho + g * boot
+            nxt = G[:, t]  # rows inactive at t come after an exit: masked out of the loss
+        return G
+
+    def fit(self, batch: CriticBatch) -> dict[str, float]:
+        if self.formulation == "ih":
+            self.rho = self.average_cost(batch)
+        mask = batch.active
+        x = batch.states[:, :-1][mask]
+        total = 0.0
+        for _ in range(self.epochs):
+            target = self.lambda_returns(batch)[mask]
+            perm = torch.randperm(x.shape[0], generator=self.generator)
+            total = 0.0
+            for i in range(0, x.shape[0], self.minibatch):
+                idx = perm[i:i + self.minibatch]
+                loss = ((self._v(x[idx]) - target[idx]) ** 2).mean()
+                self.opt.zero_grad()
+                loss.backward()
+                distributed.all_reduce_mean([p.grad for p in self.net.parameters() if p.grad is not None])
+                self.opt.step()
+                total += float(loss) * idx.numel()
+        if self.formulation == "ih":
+            visited = batch.states[:, :-1][batch.stationary & batch.active]
+            with torch.no_grad():
+                self.offset = float(self._v(visited).mean()) if visited.numel() else 0.0
+        out = {"critic_td_loss": total / max(1, x.shape[0])}
+        if self.formulation == "ih":
+            out["critic_rho"] = self.rho
+        return out
+
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
+                "offset": self.offset, "rho": self.rho}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        self.opt.load_state_dict(state["opt"])
+        self.offset, self.rho = float(state["offset"]), float(state["rho"])

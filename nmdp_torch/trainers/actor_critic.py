@@ -1,0 +1,336 @@
+"""Infinite-horizon actor-critic on tabular LMDPs/NMDPs (IHD, FE, IH; Theorems 5–8).
+
+One iteration, read top to bottom in :meth:`ActorCriticTrainer.train_step`:
+
+1. the policy's log-probabilities on every edge of P0;
+2. on-policy rollouts (seeded by (seed, rank, iteration)) — or, with ``critic=exact``,
+   the exact visitation μ instead;
+3. the critic's state value v of the current policy;
+4. the policy gradient (Theorem 8's covariance form, or Theorems 5–7), averaged across
+   ``torchrun`` workers;
+5. a step: by default the natural gradient F⁻¹g (closed form for tables, see
+   :mod:`nmdp_torch.gradients.natural`), line-searched on the exact J with ``critic=exact``;
+   or Adam/SGD, or L-BFGS with exact gradients.
+
+Every iteration also evaluates the policy exactly, so TensorBoard shows the true
+objective, the gap to the optimum J* and the critic's error.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from .. import distributed
+from ..config import value
+from ..critics import CriticBatch, build_tabular_critic
+from ..errors import ConfigError
+from ..exact import lmdp, nmdp
+from ..exact.evaluation import PolicyEvaluation, evaluate_policy, step_cost
+from ..gradients.infinite_horizon import (exact_visitation, sampled_visitation, tabular_gradient,
+                                         theorem8_w)
+from ..gradients.natural import natural_direction
+from ..policies import build_tabular_policy
+from ..problems import TABULAR, build_tabular_problem
+from ..problems.successors import Successors
+from ..rollouts.tabular import Trajectories, sample_trajectories
+from ..seeding import generator
+from .base import Trainer
+
+
+@dataclass
+class GradientStep:
+    """The policy gradient of one iteration and what it was computed from."""
+
+    grads: list[torch.Tensor]
+    succ: Successors
+    mu: torch.Tensor
+    w_next: torch.Tensor | None      # Theorem 8's w at the successors (natural steps)
+    objective: float | None          # the exact J, when the critic is exact
+    info: dict[str, float]
+
+
+class ActorCriticTrainer(Trainer):
+    problems = TABULAR
+    progress_keys = ("objective", "relative_gap", "grad_norm", "critic_error")
+
+    def __init__(self, cfg, run_dir):
+        super().__init__(cfg, run_dir)
+        self.formulation = value(cfg.formulation.name)
+        if self.formulation not in ("fe", "ihd", "ih"):
+            raise ConfigError(f"algo=actor_critic needs formulation=fe, ihd or ih, got {self.formulation}")
+        self.gamma = float(cfg.formulation.gamma) if self.formulation == "ihd" else None
+        self.gbar = self.gamma if self.formulation == "ihd" else 1.0
+        self.problem = build_tabular_problem(cfg.problem, cfg.formulation)
+        self.optimum = self._solve_optimum()
+        torch.manual_seed(cfg.seed)                      # MLP initialisation
+        self.policy = build_tabular_policy(cfg.policy, self.problem)
+        self.params = list(self.policy.parameters())
+        self.critic = build_tabular_critic(cfg.critic, self.problem, self.formulation, self.gamma, cfg.seed)
+        self.estimator = value(cfg.algo.estimator)
+        if self.estimator == "theorem8" and not getattr(self.policy, "is_tilted", False):
+            raise ConfigError(f"policy={cfg.policy.name} is not a tilt of P0, so Theorem 8 does not apply; "
+                              f"use algo.estimator=state_value (Theorems 5–7)")
+        self.optimizer_name = value(cfg.algo.optimizer)
+        if self.optimizer_name == "lbfgs" and not self.critic.exact:
+            raise ConfigError("algo.optimizer=lbfgs needs deterministic gradients: use critic=exact")
+        self.optimizer = {
+            "lbfgs": lambda: torch.optim.LBFGS(self.params, lr=1.0, max_iter=1, history_size=50,
+                                               line_search_fn="strong_wolfe",
+                                               tolerance_grad=0.0, tolerance_change=0.0),
+            "adam": lambda: torch.optim.Adam(self.params, lr=cfg.algo.lr),
+            "sgd": lambda: torch.optim.SGD(self.params, lr=cfg.algo.lr),
+            "natural": lambda: None,
+        }[self.optimizer_name]()
+        self.all_successors = self.problem.successors()
+
+    def _solve_optimum(self):
+        p = self.problem
+        if p.cost_type == "lmdp":
+            return lmdp.solve(p, self.formulation, self.gamma)
+        return nmdp.solve(p, self.formulation, self.gamma)   # the infimum over tilts (not attained)
+
+    # ------------------------------------------------------------------ one iteration
+    def train_step(self, iteration: int) -> dict[str, float]:
+        log_pi = self.edge_log_probs()
+        scalars = self.exact_scalars(log_pi) if iteration % max(1, self.cfg.algo.eval_every) == 0 else {}
+        if self.optimizer_name == "lbfgs":
+            return {**scalars, **self.lbfgs_step(iteration)}
+        step = self.policy_gradient(log_pi, iteration)          # rollouts -> critic -> gradient
+        if self.optimizer_name == "natural":
+            direction, cg_iters = natural_direction(self.policy, step.succ, step.mu, step.grads, step.w_next)
+            step.info["cg_iterations"] = float(cg_iters)
+            if self.critic.exact:
+                step.info["step_size"] = self.line_search(direction, step.grads, step.objective)
+            else:
+                step.info.update(self.trust_region_step(direction, step, float(self.cfg.algo.lr)))
+        else:
+            for p, g in zip(self.params, step.grads):
+                p.grad = g
+            if self.cfg.algo.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.params, self.cfg.algo.grad_clip)
+            self.optimizer.step()
+        return {**scalars, **step.info}
+
+    def edge_log_probs(self) -> torch.Tensor:
+        with torch.no_grad():
+            return self.policy.log_prob(self.all_successors)
+
+    def policy_gradient(self, log_pi: torch.Tensor, iteration: int) -> GradientStep:
+        """Theorem 8 (or 5–7) at the current policy, exact or from this iteration's rollouts."""
+        info: dict[str, float] = {}
+        objective = None
+        if self.critic.exact:
+            ev = self.critic.evaluate(log_pi)
+            visitation, v, objective = exact_visitation(self.problem, ev, self.formulation), ev.v, ev.objective
+        else:
+            traj = self.collect(log_pi, iteration)
+            self.samples += traj.num_transitions
+            info.update(self.critic.fit(self.critic_batch(traj, log_pi)))
+            visitation = sampled_visitation(traj, self.formulation, self.gamma, self.problem.n)
+            v = self.value_table()
+            if self.formulation == "fe":
+                info["exit_fraction"] = float(traj.exited.double().mean())
+        succ = self.problem.successors(visitation.states)
+        grads = tabular_gradient(self.estimator, self.policy, self.problem, visitation, v,
+                                 self.formulation, self.gamma, self.params, succ=succ)
+        distributed.all_reduce_mean(grads)
+        wd = float(self.cfg.algo.weight_decay)
+        if wd:
+            grads = [g + wd * p.detach() for g, p in zip(grads, self.params)]
+            if objective is not None:
+                objective += 0.5 * wd * sum(float((p * p).sum()) for p in self.params)
+        w_next = None
+        if getattr(self.policy, "is_tilted", False):
+            with torch.no_grad():
+                w_next = theorem8_w(self.policy.f(succ.next), v[succ.next], self.gbar,
+                                    self.problem.cost_type, self.problem.q[succ.next])
+        info["grad_norm"] = math.sqrt(sum(float((g * g).sum()) for g in grads))
+        return GradientStep(grads, succ, visitation.weights, w_next, objective, info)
+
+    def collect(self, log_pi: torch.Tensor, iteration: int) -> Trajectories:
+        a = self.cfg.algo
+        gen = generator(self.cfg.seed, "rollout", self.rank, iteration)
+        return sample_trajectories(self.problem, log_pi, a.num_trajectories, a.horizon, self.formulation,
+                                   gen, burn_in=a.burn_in if self.formulation == "ih" else 0)
+
+    def critic_batch(self, traj: Trajectories, log_pi: torch.Tensor) -> CriticBatch:
+        """Per-step costs: the exact expected cost c_Π(x_t) of each visited state (MATH.md §6:
+        same mean as the sampled cost, less variance)."""
+        p = self.problem
+        c = step_cost(p, log_pi)
+        x, x_next = traj.states[:, :-1], traj.states[:, 1:]
+        term = p.terminal[x_next] & traj.active if self.formulation == "fe" else torch.zeros_like(traj.active)
+        L = traj.active.shape[1]
+        stationary = (torch.arange(L) >= traj.burn_in).expand_as(traj.active)
+        return CriticBatch(traj.states, traj.active, c[x], term, p.terminal_value()[x_next], stationary)
+
+    def value_table(self) -> torch.Tensor:
+        """v at every state, with the known terminal value on first-exit terminals."""
+        v = self.critic.values(torch.arange(self.problem.n))
+        if self.formulation == "fe":
+            v = torch.where(self.problem.terminal, self.problem.terminal_value(), v)
+        return v
+
+    # ------------------------------------------------------------------ steps
+    def move(self, direction: list[torch.Tensor], eta: float) -> None:
+        with torch.no_grad():
+            for p, d in zip(self.params, direction):
+                p.sub_(eta * d)
+
+    def trust_region_step(self, direction: list[torch.Tensor], step: GradientStep, eta: float,
+                          max_halvings: int = 20) -> dict[str, float]:
+        """θ ← θ − η d, halving η until the μ-averaged KL(Π_old ‖ Π_new) over the visited
+        states is at most ``algo.max_kl`` (a TRPO-style trust region: one bad critic fit
+        cannot throw the policy far)."""
+        max_kl = self.cfg.algo.max_kl
+        start = [p.detach().clone() for p in self.params]
+        with torch.no_grad():
+            old = self.policy.log_prob(step.succ)
+        weights = step.mu / step.mu.sum()
+        kl = 0.0
+        for _ in range(max_halvings):
+            with torch.no_grad():
+                for p, p0, d in zip(self.params, start, direction):
+                    p.copy_(p0 - eta * d)
+                if max_kl is None:
+                    break
+                new = self.policy.log_prob(step.succ)
+                kl = float(weights @ step.succ.expect(torch.exp(old), old - new))
+            if kl <= max_kl:
+                break
+            eta *= 0.5
+        return {"step_size": eta, "step_kl": kl}
+
+    def line_search(self, direction: list[torch.Tensor], grads: list[torch.Tensor], J: float,
+                    c1: float = 1e-4, max_halvings: int = 30) -> float:
+        """Backtracking (Armijo) on the exact objective, from the unit natural step."""
+        start = [p.detach().clone() for p in self.params]
+        slope = sum(float((g * d).sum()) for g, d in zip(grads, direction))
+        eta = 1.0
+        for _ in range(max_halvings):
+            with torch.no_grad():
+                for p, p0, d in zip(self.params, start, direction):
+                    p.copy_(p0 - eta * d)
+            J_new = self.exact_objective()
+            if J_new <= J - c1 * eta * slope:
+                return eta
+            eta *= 0.5
+        with torch.no_grad():   # no decrease found (at the optimum to rounding): stay
+            for p, p0 in zip(self.params, start):
+                p.copy_(p0)
+        return 0.0
+
+    def exact_objective(self) -> float:
+        J = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation, self.gamma).objective
+        wd = float(self.cfg.algo.weight_decay)
+        return J + 0.5 * wd * sum(float((p * p).sum()) for p in self.params) if wd else J
+
+    def lbfgs_step(self, iteration: int) -> dict[str, float]:
+        info: dict[str, float] = {}
+
+        def closure():
+            step = self.policy_gradient(self.edge_log_probs(), iteration)
+            for p, g in zip(self.params, step.grads):
+                p.grad = g
+            info.update(step.info)
+            return torch.tensor(step.objective, dtype=torch.float64)
+
+        self.optimizer.step(closure)
+        return info
+
+    # ------------------------------------------------------------------ exact monitoring
+    def exact_scalars(self, log_pi: torch.Tensor) -> dict[str, float]:
+        ev = evaluate_policy(self.problem, log_pi, self.formulation, self.gamma)
+        out = {"objective": ev.objective, "relative_gap": self.relative_gap(ev.objective)}
+        mu = ev.mu / ev.mu.sum()
+        out["kl_per_step"] = float(mu @ (ev.cost - (self.problem.q if self.problem.cost_type == "lmdp" else 0)))
+        if not self.critic.exact and self.iteration > 0:
+            v_c, v_x = self.value_table(), ev.v
+            if self.formulation == "ih":  # differential values: compare up to the constant
+                v_c = v_c - mu @ v_c
+            out["critic_error"] = float(torch.sqrt(mu @ (v_c - v_x) ** 2))
+        self._last_objective = ev.objective
+        return out
+
+    def relative_gap(self, J: float) -> float:
+        J_star = self.optimum.objective
+        return (J - J_star) / max(abs(J_star), 1e-300)
+
+    def should_stop(self, scalars: dict[str, float]) -> bool:
+        target = self.cfg.algo.target_gap
+        return target is not None and scalars.get("relative_gap", math.inf) <= target
+
+    def final_metrics(self) -> dict[str, Any]:
+        ev = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation, self.gamma)
+        return {"objective": ev.objective, "optimum": self.optimum.objective,
+                "relative_gap": self.relative_gap(ev.objective), "formulation": self.formulation,
+                "problem": self.problem.name, "num_states": self.problem.n,
+                "cost_type": self.problem.cost_type,
+                "optimum_attained_by_family": self.problem.cost_type == "lmdp"}
+
+    # ------------------------------------------------------------------ checkpoints
+    def parameters(self) -> list[torch.Tensor]:
+        return self.params
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
+                "optimizer": self.optimizer.state_dict() if self.optimizer else {}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        if self.optimizer:
+            self.optimizer.load_state_dict(state["optimizer"])
+
+    # ------------------------------------------------------------------ evaluate.py
+    def evaluate(self, eval_cfg, out_dir: str) -> dict[str, Any]:
+        from ..plotting import plot_tabular_evaluation
+        from ..rollouts.tabular import sample_trajectories
+        p, f = self.problem, self.formulation
+        log_pi = self.edge_log_probs()
+        ev = evaluate_policy(p, log_pi, f, self.gamma)
+        gen = generator(eval_cfg.seed, "eval")
+        a = self.cfg.algo
+        horizon = max(a.horizon, 1000) if f == "fe" else a.horizon
+        traj = sample_trajectories(p, log_pi, eval_cfg.num_rollouts, horizon, f, gen,
+                                   burn_in=a.burn_in if f == "ih" else 0)
+        mc, se = monte_carlo_objective(p, traj, log_pi, f, self.gamma)
+        metrics = {"objective": ev.objective, "optimum": self.optimum.objective,
+                   "relative_gap": self.relative_gap(ev.objective),
+                   "objective_monte_carlo": mc, "objective_monte_carlo_stderr": se,
+                   "num_rollouts": int(eval_cfg.num_rollouts), "formulation": f}
+        if f == "fe":
+            metrics["exit_fraction"] = float(traj.exited.double().mean())
+        path = plot_tabular_evaluation(p, ev, self.optimum, traj, f, os.path.join(out_dir, "evaluation.png"))
+        if path:
+            metrics["figure"] = path
+        return metrics
+
+
+def monte_carlo_objective(problem, traj: Trajectories, log_pi: torch.Tensor, formulation: str,
+                          gamma: float | None) -> tuple[float, float]:
+    """J estimated from sampled trajectories alone, with its standard error.
+
+    Per-step cost: q(x) + log Π/P0 of the sampled transition (LMDP), q(x') (NMDP).
+    """
+    x, x_next = traj.states[:, :-1], traj.states[:, 1:]
+    edge = problem.edge_index(x, x_next)
+    if problem.cost_type == "lmdp":
+        c = problem.q[x] + (log_pi[edge] - problem.log_p0[edge])
+    else:
+        c = problem.q[x_next]
+    c = c * traj.active
+    B, L = c.shape
+    if formulation == "ihd":
+        per_run = (c * gamma ** torch.arange(L, dtype=torch.float64)).sum(1)
+    elif formulation == "fe":
+        per_run = c.sum(1) + problem.terminal_value()[traj.states[:, -1]] * traj.exited
+    else:
+        keep = torch.arange(L) >= traj.burn_in
+        per_run = (c * keep).sum(1) / max(1, L - traj.burn_in)
+    return float(per_run.mean()), float(per_run.std() / math.sqrt(B))
