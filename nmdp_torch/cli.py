@@ -70,9 +70,9 @@ def run_train(cfg: DictConfig) -> dict:
             cfg, ckpt, overrides = resumed_config(cfg)
         _setup(cfg)
         run_dir = _run_dir()
+        trainer = build_trainer(cfg, run_dir)      # builds and validates the problem
         if distributed.is_main():
             print(f"run dir: {run_dir}", file=sys.stderr)
-        trainer = build_trainer(cfg, run_dir)
         trainer.overrides = [o for o in overrides if not o.startswith("resume=")]
         if ckpt is not None:
             trainer.restore(ckpt)

@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Optional
 
 
-class Estimator(str, Enum):
+class Estimator(StrEnum):
     theorem8 = "theorem8"          # covariance form for tilted policies (MATH.md §5)
     state_value = "state_value"    # Theorems 5–7, any parameterisation (MATH.md §4)
 
 
-class Optimizer(str, Enum):
+class Optimizer(StrEnum):
     natural = "natural"  # natural gradient F⁻¹g (closed form on tables), line search with critic=exact
     adam = "adam"
     sgd = "sgd"

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import List
 
 from .policies import Activation
 
 
-class LinearFeatures(str, Enum):
+class LinearFeatures(StrEnum):
     one_hot = "one_hot"   # exact representation on tables
     problem = "problem"   # the problem's own state features (plus a constant)
 

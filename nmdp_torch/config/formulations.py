@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 
-class Formulation(str, Enum):
+class Formulation(StrEnum):
     fe = "fe"     # first exit
     ihd = "ihd"   # infinite horizon, discounted
     ih = "ih"     # infinite horizon, average cost

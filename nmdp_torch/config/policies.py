@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import List
 
 
-class Activation(str, Enum):
+class Activation(StrEnum):
     tanh = "tanh"
     relu = "relu"
     elu = "elu"

@@ -3,24 +3,24 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import List, Optional
 
 from omegaconf import MISSING
 
 
-class CostType(str, Enum):
+class CostType(StrEnum):
     lmdp = "lmdp"   # q(x) + KL(Π(·|x) ‖ P0(·|x))
     nmdp = "nmdp"   # ℓ(x, x') = q(x'), the state cost on arrival
 
 
-class Layout(str, Enum):
+class Layout(StrEnum):
     open = "open"
     rooms = "rooms"
     random = "random"
 
 
-class Start(str, Enum):
+class Start(StrEnum):
     uniform = "uniform"   # every non-terminal cell equally likely
     corner = "corner"     # the first free cell (top-left)
 

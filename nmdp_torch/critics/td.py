@@ -71,7 +71,7 @@ class TDCritic(Critic):
                 loss.backward()
                 distributed.all_reduce_mean([p.grad for p in self.net.parameters() if p.grad is not None])
                 self.opt.step()
-                total += float(loss) * idx.numel()
+                total += float(loss.detach()) * idx.numel()
         if self.formulation == "ih":
             visited = batch.states[:, :-1][batch.stationary & batch.active]
             with torch.no_grad():

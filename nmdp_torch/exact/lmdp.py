@@ -73,7 +73,7 @@ def bellman_residual(problem: TabularProblem, v: torch.Tensor, formulation: str,
 
 
 def solve(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
-          tol: float = 1e-10, max_newton: int = 100) -> Solution:
+          tol: float = 1e-12, max_newton: int = 100) -> Solution:
     """The optimal value, policy and objective of an LMDP (see module docstring)."""
     if problem.cost_type != "lmdp":
         raise ValueError("solve() is for LMDP costs; use exact.nmdp.solve for NMDPs")

@@ -54,6 +54,9 @@ class GradientStep:
     info: dict[str, float]
 
 
+CONVERGED = 1e-14   # exact gradients: a step that lowers J by less than this (relative) is rounding
+
+
 class ActorCriticTrainer(Trainer):
     problems = TABULAR
     progress_keys = ("objective", "relative_gap", "grad_norm", "critic_error")
@@ -105,7 +108,8 @@ class ActorCriticTrainer(Trainer):
             direction, cg_iters = natural_direction(self.policy, step.succ, step.mu, step.grads, step.w_next)
             step.info["cg_iterations"] = float(cg_iters)
             if self.critic.exact:
-                step.info["step_size"] = self.line_search(direction, step.grads, step.objective)
+                eta, J_new = self.line_search(direction, step.grads, step.objective)
+                step.info.update(step_size=eta, relative_decrease=(step.objective - J_new) / max(abs(J_new), 1e-300))
             else:
                 step.info.update(self.trust_region_step(direction, step, float(self.cfg.algo.lr)))
         else:
@@ -144,8 +148,8 @@ class ActorCriticTrainer(Trainer):
             grads = [g + wd * p.detach() for g, p in zip(grads, self.params)]
             if objective is not None:
                 objective += 0.5 * wd * sum(float((p * p).sum()) for p in self.params)
-        w_next = None
-        if getattr(self.policy, "is_tilted", False):
+        w_next = None   # the table closed form F⁻¹g = −w holds without a penalty only
+        if getattr(self.policy, "is_tilted", False) and not wd:
             with torch.no_grad():
                 w_next = theorem8_w(self.policy.f(succ.next), v[succ.next], self.gbar,
                                     self.problem.cost_type, self.problem.q[succ.next])
@@ -207,8 +211,9 @@ class ActorCriticTrainer(Trainer):
         return {"step_size": eta, "step_kl": kl}
 
     def line_search(self, direction: list[torch.Tensor], grads: list[torch.Tensor], J: float,
-                    c1: float = 1e-4, max_halvings: int = 30) -> float:
-        """Backtracking (Armijo) on the exact objective, from the unit natural step."""
+                    c1: float = 1e-4, max_halvings: int = 30) -> tuple[float, float]:
+        """Backtracking (Armijo) on the exact objective, from the unit natural step.
+        Returns the step taken and the new objective."""
         start = [p.detach().clone() for p in self.params]
         slope = sum(float((g * d).sum()) for g, d in zip(grads, direction))
         eta = 1.0
@@ -218,12 +223,12 @@ class ActorCriticTrainer(Trainer):
                     p.copy_(p0 - eta * d)
             J_new = self.exact_objective()
             if J_new <= J - c1 * eta * slope:
-                return eta
+                return eta, J_new
             eta *= 0.5
         with torch.no_grad():   # no decrease found (at the optimum to rounding): stay
             for p, p0 in zip(self.params, start):
                 p.copy_(p0)
-        return 0.0
+        return 0.0, J
 
     def exact_objective(self) -> float:
         J = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation, self.gamma).objective
@@ -262,8 +267,11 @@ class ActorCriticTrainer(Trainer):
         return (J - J_star) / max(abs(J_star), 1e-300)
 
     def should_stop(self, scalars: dict[str, float]) -> bool:
+        """Stop at the target gap, or (exact gradients) once no step decreases J any more."""
         target = self.cfg.algo.target_gap
-        return target is not None and scalars.get("relative_gap", math.inf) <= target
+        if target is not None and scalars.get("relative_gap", math.inf) <= target:
+            return True
+        return self.critic.exact and scalars.get("relative_decrease", 1.0) <= CONVERGED
 
     def final_metrics(self) -> dict[str, Any]:
         ev = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation, self.gamma)
