@@ -39,6 +39,24 @@ def all_reduce_mean(tensors: list[torch.Tensor]) -> None:
         t.div_(size)
 
 
+def active() -> bool:
+    return dist.is_available() and dist.is_initialized()
+
+
+def all_reduce_max(tensors: list[torch.Tensor]) -> None:
+    if active():
+        for t in tensors:
+            dist.all_reduce(t, op=dist.ReduceOp.MAX)
+
+
+def all_reduce_mean_scalar(x: float) -> float:
+    if not active():
+        return x
+    t = torch.tensor([x], dtype=torch.float64)
+    all_reduce_mean([t])
+    return float(t)
+
+
 def all_reduce_sum(t: torch.Tensor) -> torch.Tensor:
     if dist.is_available() and dist.is_initialized():
         dist.all_reduce(t, op=dist.ReduceOp.SUM)
@@ -48,3 +66,15 @@ def all_reduce_sum(t: torch.Tensor) -> torch.Tensor:
 def barrier() -> None:
     if dist.is_available() and dist.is_initialized():
         dist.barrier()
+
+
+def check_in_sync(tensors: list[torch.Tensor], what: str = "parameters") -> None:
+    """Raise if the workers' copies of ``tensors`` differ (data parallelism must keep them equal)."""
+    if not active():
+        return
+    for t in tensors:
+        hi, lo = t.detach().clone(), t.detach().clone()
+        dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+        dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+        if not torch.equal(hi, lo):
+            raise RuntimeError(f"torchrun workers disagree on their {what}: data-parallel steps diverged")

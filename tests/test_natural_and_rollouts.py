@@ -57,8 +57,10 @@ def test_table_closed_form_is_the_natural_direction():
     vis = exact_visitation(p, ev, "ihd")
     succ = p.successors(vis.states)
     g = tabular_gradient("theorem8", pol, p, vis, ev.v, "ihd", 0.9, params, succ=succ)
-    w = theorem8_w(pol.f(succ.next).detach(), ev.v[succ.next], 0.9)
-    closed = table_natural_direction(pol, succ, w)[0]
+    w = theorem8_w(pol.f(torch.arange(p.n)).detach(), ev.v, 0.9)
+    support = torch.zeros(p.n, dtype=torch.bool)
+    support[succ.next] = True
+    closed = table_natural_direction(w, support)[0]
     cg, _ = conjugate_gradient_direction(pol, succ, vis.weights, g, damping=1e-12, max_iter=500, rtol=1e-13)
     diff = closed - cg[0]
     assert float((diff - diff.mean()).abs().max()) < 1e-6 * float(closed.abs().max())

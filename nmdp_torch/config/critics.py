@@ -28,6 +28,7 @@ class LSTDCriticConfig:
     ridge: float = 1e-3
     features: LinearFeatures = LinearFeatures.one_hot
     memory: float = 0.9                   # forgetting factor for A, b across iterations (0: this batch)
+    memory_max_kl: float = 0.01           # ... reused only after a policy step with KL below this
 
 
 @dataclass

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import distributed
+
 
 @dataclass
 class CriticBatch:
@@ -40,7 +42,8 @@ class Critic:
         self.gamma = float(gamma) if formulation == "ihd" else 1.0   # ḡ
         self.rho = 0.0                                               # IH average cost
 
-    def fit(self, batch: CriticBatch) -> dict[str, float]:
+    def fit(self, batch: CriticBatch, reuse: bool = True) -> dict[str, float]:
+        """Fit to ``batch``. ``reuse=False``: the policy just moved far, forget older data."""
         raise NotImplementedError
 
     def values(self, states: torch.Tensor) -> torch.Tensor:
@@ -53,5 +56,8 @@ class Critic:
         pass
 
     def average_cost(self, batch: CriticBatch) -> float:
+        """Mean step cost over stationary transitions, pooled over torchrun workers."""
         mask = batch.stationary & batch.active
-        return float(batch.cost[mask].mean()) if bool(mask.any()) else 0.0
+        t = torch.tensor([float(batch.cost[mask].sum()), float(mask.sum())], dtype=torch.float64)
+        distributed.all_reduce_sum(t)
+        return float(t[0] / t[1]) if t[1] > 0 else 0.0

@@ -13,8 +13,9 @@
 * The ridge pulls toward the previous fit rather than toward 0, so a state that this
   batch never visited keeps its last estimate.
 * With ``memory`` β > 0 the statistics are running sums, β × the previous ones plus this
-  batch's (the policy moves slowly, so older transitions are nearly on-policy; β = 0 is
-  textbook LSTD on this batch alone).
+  batch's, as long as the policy moves slowly enough for older transitions to be nearly
+  on-policy (the trainer passes ``reuse=False`` after a large step); β = 0 is textbook
+  LSTD on this batch alone.
 * Under ``torchrun`` the statistics are summed over workers, so every rank fits the same critic.
 """
 
@@ -71,11 +72,13 @@ class LSTDCritic(Critic):
                 "N": torch.tensor([float(batch.num)], dtype=torch.float64),
                 "Ns": torch.tensor([float(stationary.numel())], dtype=torch.float64)}
 
-    def fit(self, batch: CriticBatch) -> dict[str, float]:
+    def fit(self, batch: CriticBatch, reuse: bool = True) -> dict[str, float]:
+        """Fit to ``batch``; with ``reuse`` (and memory > 0) keep the discounted older statistics."""
         new = self.batch_statistics(batch)
         for t in new.values():
             distributed.all_reduce_sum(t)
-        self.stats = {k: self.memory * self.stats[k] + new[k] for k in new}
+        m = self.memory if reuse else 0.0
+        self.stats = {k: m * self.stats[k] + new[k] for k in new}
         S = self.stats
         N = max(float(S["N"]), 1.0)
         d = self.phi.shape[1]

@@ -12,6 +12,7 @@ average to zero. Gradients are averaged across ``torchrun`` workers.
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import torch
@@ -54,18 +55,23 @@ class TDCritic(Critic):
             nxt = G[:, t]  # rows inactive at t come after an exit: masked out of the loss
         return G
 
-    def fit(self, batch: CriticBatch) -> dict[str, float]:
+    def fit(self, batch: CriticBatch, reuse: bool = True) -> dict[str, float]:
         if self.formulation == "ih":
             self.rho = self.average_cost(batch)
         mask = batch.active
         x = batch.states[:, :-1][mask]
+        # The same number of minibatches on every torchrun worker (their collectives must pair up).
+        n_max = torch.tensor([float(x.shape[0])])
+        distributed.all_reduce_max([n_max])
+        num_batches = max(1, math.ceil(float(n_max) / self.minibatch))
         total = 0.0
         for _ in range(self.epochs):
             target = self.lambda_returns(batch)[mask]
             perm = torch.randperm(x.shape[0], generator=self.generator)
             total = 0.0
-            for i in range(0, x.shape[0], self.minibatch):
-                idx = perm[i:i + self.minibatch]
+            for idx in torch.tensor_split(perm, num_batches):
+                if idx.numel() == 0:
+                    idx = perm[:1]
                 loss = ((self._v(x[idx]) - target[idx]) ** 2).mean()
                 self.opt.zero_grad()
                 loss.backward()
@@ -75,7 +81,9 @@ class TDCritic(Critic):
         if self.formulation == "ih":
             visited = batch.states[:, :-1][batch.stationary & batch.active]
             with torch.no_grad():
-                self.offset = float(self._v(visited).mean()) if visited.numel() else 0.0
+                t = torch.tensor([float(self._v(visited).sum()), float(visited.numel())], dtype=torch.float64)
+            distributed.all_reduce_sum(t)
+            self.offset = float(t[0] / t[1]) if t[1] > 0 else 0.0
         out = {"critic_td_loss": total / max(1, x.shape[0])}
         if self.formulation == "ih":
             out["critic_rho"] = self.rho

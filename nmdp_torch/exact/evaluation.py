@@ -51,7 +51,11 @@ def kl_per_state(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
 
 
 def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: str,
-                    gamma: float | None = None) -> PolicyEvaluation:
+                    gamma: float | None = None, visitation: bool = True) -> PolicyEvaluation:
+    """v, μ and J of the policy with edge log-probabilities ``log_pi``.
+
+    ``visitation=False`` skips μ (one transposed solve) for IHD and FE when only v is needed.
+    """
     log_pi = log_pi.detach().to(torch.float64)
     c = step_cost(problem, log_pi)
     Pi = problem.csr(torch.exp(log_pi))
@@ -62,7 +66,7 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     if formulation == "ihd":
         system = SparseSystem(I - gamma * Pi)
         v = system.solve(cn)
-        mu = system.solve(mu0, transpose=True)
+        mu = system.solve(mu0, transpose=True) if visitation else np.full(n, np.nan)
         return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v))
     if formulation == "fe":
         N = problem.nonterminal.numpy()
@@ -72,7 +76,7 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
         v = vT.copy()
         v[N] = system.solve(cn[N] + PiN @ vT)
         mu = np.zeros(n)
-        mu[N] = system.solve(mu0[N], transpose=True)
+        mu[N] = system.solve(mu0[N], transpose=True) if visitation else np.nan
         occupancy = mu0 + Pi.T @ mu
         return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v), occupancy=t(occupancy))
     if formulation == "ih":

@@ -3,7 +3,7 @@
 Small and medium systems use a sparse LU (SuperLU); above ``DIRECT_MAX_N`` unknowns an
 iterative solver (BiCGSTAB, then GMRES) is tried first, since the systems here are
 usually well conditioned (I − γΠ with γ < 1, or first exit under a policy that heads for
-the exit), and the LU is the fallback. Every solve is checked against its residual.
+the exit), and the LU is the fallback when it does not converge within its residual check.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
-DIRECT_MAX_N = 200_000
+DIRECT_MAX_N = 300_000
 RTOL = 1e-13
 
 
@@ -46,8 +46,7 @@ class SparseSystem:
         d = A.diagonal()
         M = sp.diags(np.where(d != 0, 1.0 / np.where(d != 0, d, 1.0), 1.0))
         scale = max(np.abs(b).max(), 1e-300)
-        for solver in (spl.bicgstab, spl.gmres):
-            x, info = solver(A, b, rtol=RTOL, atol=0.0, maxiter=2000, M=M)
-            if info == 0 and np.abs(A @ x - b).max() <= 1e-10 * scale:
-                return x
+        x, info = spl.bicgstab(A, b, rtol=RTOL, atol=0.0, maxiter=300, M=M)
+        if info == 0 and np.all(np.isfinite(x)) and np.abs(A @ x - b).max() <= 1e-10 * scale:
+            return x
         return None

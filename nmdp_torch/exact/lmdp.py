@@ -24,6 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 import torch
+from scipy.sparse import csgraph
 
 from ..problems.successors import segment_logsumexp
 from ..problems.tabular import TabularProblem
@@ -102,8 +103,8 @@ def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     if np.all(z > Z_MIN):
         v[torch.from_numpy(N)] = torch.from_numpy(-np.log(z))
         return v, "z-linear-solve"
-    # Underflow: start Newton from the passive policy's value instead.
-    return _passive_value(problem, "fe", None), "newton"
+    # Underflow: start Newton from the cheapest deterministic paths instead.
+    return _path_value(problem, problem.terminal.numpy()), "newton"
 
 
 def _ih_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
@@ -123,11 +124,34 @@ def _ih_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     if z is not None and np.all(z > Z_MIN * z.max()):
         v = -np.log(z / z.max())
         return torch.from_numpy(v), "eigenvector"
-    return _passive_value(problem, "ih", None), "newton"
+    q = problem.q.numpy()
+    return _path_value(problem, q == q.min()), "newton"
 
 
 def _passive_value(problem, formulation, gamma) -> torch.Tensor:
     return evaluate_policy(problem, problem.log_p0, formulation, gamma).v
+
+
+def _path_value(problem: TabularProblem, targets: np.ndarray) -> torch.Tensor:
+    """A starting point for Newton where z underflows: the cost of the cheapest deterministic
+    path to ``targets``, each step x -> x' costing q(x) − log P0(x'|x) (the LMDP cost of moving
+    there with certainty, an upper bound on v*). Dijkstra on the reversed graph; needs q ≥ 0,
+    else the passive value is used."""
+    q = problem.q.numpy()
+    if q.min() < 0:
+        return problem.q.clone()
+    P = problem.scipy_P0().tocoo()
+    n = problem.n
+    w = q[P.row] - np.log(P.data) + 1e-300   # csgraph treats 0 weights as missing edges
+    keep = P.row != P.col
+    t = np.flatnonzero(targets)
+    rows = np.concatenate([P.col[keep], np.full(t.size, n)])   # reversed: x' -> x
+    cols = np.concatenate([P.row[keep], t])
+    data = np.concatenate([w[keep], np.full(t.size, 1e-300)])
+    G = sp.csr_matrix((data, (rows, cols)), shape=(n + 1, n + 1))
+    d = csgraph.dijkstra(G, directed=True, indices=n)[:n]
+    v = np.where(targets, q, d)
+    return torch.from_numpy(np.where(np.isfinite(v), v, q.max() * n))
 
 
 def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution:
@@ -140,13 +164,13 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         rho = evaluate_policy(problem, tilted_log_pi(problem, g * v), "ih").rho
     res = bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
     while res > tol * scale and it < max_newton:
-        ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma)
+        ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma, visitation=False)
         v, rho = ev.v, ev.rho
         it += 1
         res = bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
         scale = max(1.0, float(v.abs().max()))
     log_pi = tilted_log_pi(problem, g * v)
-    ev = evaluate_policy(problem, log_pi, formulation, gamma)
+    ev = evaluate_policy(problem, log_pi, formulation, gamma, visitation=False)
     if formulation == "ih":
         v = ev.v  # normalised so that μ*·v = 0
     method = method if it == 0 else f"{method}+newton" if method != "newton" else "newton"

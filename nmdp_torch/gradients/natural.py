@@ -18,13 +18,18 @@ from f = 0 stop percent-level short of J* on a 10×10 grid (see README, "Optimis
 
 from __future__ import annotations
 
+import warnings
 from typing import Sequence
 
 import torch
 from torch.func import functional_call, jvp
 
+from .. import distributed
 from ..policies.tilted import TableTilt
 from ..problems.successors import Successors
+
+# torch's forward-mode AD registers its decompositions through torch.jit.script, which warns.
+warnings.filterwarnings("ignore", message="`torch.jit.script` is deprecated", category=FutureWarning)
 
 
 def _dot(a: Sequence[torch.Tensor], b: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -50,8 +55,12 @@ def fisher_vector_product(policy, succ: Successors, mu: torch.Tensor, vec: Seque
 def conjugate_gradient_direction(policy, succ: Successors, mu: torch.Tensor, grads: Sequence[torch.Tensor], *,
                                  damping: float = 1e-6, max_iter: int = 50,
                                  rtol: float = 1e-10) -> tuple[list[torch.Tensor], int]:
-    """Solve (F + damping·Σμ·I) d = g by conjugate gradients; returns (d, iterations)."""
-    damp = damping * float(mu.sum())
+    """Solve (F + damping·Σμ·I) d = g by conjugate gradients; returns (d, iterations).
+
+    Under ``torchrun`` each Fisher-vector product is averaged across workers (as ``grads``
+    already are), so every rank solves the same system and takes the same step.
+    """
+    damp = damping * float(distributed.all_reduce_mean_scalar(float(mu.sum())))
     x = [torch.zeros_like(g) for g in grads]
     r = [g.clone() for g in grads]
     p = [g.clone() for g in grads]
@@ -60,6 +69,7 @@ def conjugate_gradient_direction(policy, succ: Successors, mu: torch.Tensor, gra
     it = 0
     while it < max_iter and rr > stop and rr > 0:
         Ap = fisher_vector_product(policy, succ, mu, p, damp)
+        distributed.all_reduce_mean(Ap)
         alpha = rr / _dot(p, Ap)
         x = [xi + alpha * pi for xi, pi in zip(x, p)]
         r = [ri - alpha * ai for ri, ai in zip(r, Ap)]
@@ -70,17 +80,24 @@ def conjugate_gradient_direction(policy, succ: Successors, mu: torch.Tensor, gra
     return x, it
 
 
-def table_natural_direction(policy, succ: Successors, w_next: torch.Tensor) -> list[torch.Tensor]:
-    """F⁻¹ g for a table tilt in closed form: −w on the states that appear as successors."""
-    f = policy.tilt.f
-    d = torch.zeros_like(f)
-    d[succ.next] = -w_next.detach()
-    return [d]
+def table_natural_direction(w: torch.Tensor, support: torch.Tensor) -> list[torch.Tensor]:
+    """F⁻¹ g for a table tilt in closed form: −w on the ``support`` (the states some visited
+    state can move to; elsewhere F is zero and the direction is 0).
+
+    ``w`` (n,) is Theorem 8's w at every state; w(x') depends on x' alone.
+    """
+    return [torch.where(support, -w.detach(), torch.zeros_like(w))]
 
 
 def natural_direction(policy, succ: Successors, mu: torch.Tensor, grads: Sequence[torch.Tensor],
-                      w_next: torch.Tensor | None = None, **cg) -> tuple[list[torch.Tensor], int]:
-    """The natural gradient direction F⁻¹ g (closed form for table tilts, else CG)."""
-    if w_next is not None and isinstance(getattr(policy, "tilt", None), TableTilt):
-        return table_natural_direction(policy, succ, w_next), 0
+                      w: torch.Tensor | None = None, **cg) -> tuple[list[torch.Tensor], int]:
+    """The natural gradient direction F⁻¹ g (closed form for table tilts given ``w``, else CG).
+
+    Under ``torchrun`` the workers' successor sets are pooled, so every rank takes the same step.
+    """
+    if w is not None and isinstance(getattr(policy, "tilt", None), TableTilt):
+        support = torch.zeros(w.shape[0], dtype=w.dtype)
+        support[succ.next] = 1.0
+        distributed.all_reduce_max([support])
+        return table_natural_direction(w, support > 0), 0
     return conjugate_gradient_direction(policy, succ, mu, grads, **cg)

@@ -49,7 +49,7 @@ class GradientStep:
     grads: list[torch.Tensor]
     succ: Successors
     mu: torch.Tensor
-    w_next: torch.Tensor | None      # Theorem 8's w at the successors (natural steps)
+    w: torch.Tensor | None           # Theorem 8's w at every state (table natural steps)
     objective: float | None          # the exact J, when the critic is exact
     info: dict[str, float]
 
@@ -90,6 +90,7 @@ class ActorCriticTrainer(Trainer):
             "natural": lambda: None,
         }[self.optimizer_name]()
         self.all_successors = self.problem.successors()
+        self.last_step_kl = math.inf   # KL of the previous policy step (critic memory reuse)
 
     def _solve_optimum(self):
         p = self.problem
@@ -104,21 +105,31 @@ class ActorCriticTrainer(Trainer):
         if self.optimizer_name == "lbfgs":
             return {**scalars, **self.lbfgs_step(iteration)}
         step = self.policy_gradient(log_pi, iteration)          # rollouts -> critic -> gradient
+        with torch.no_grad():
+            before = self.policy.log_prob(step.succ)
         if self.optimizer_name == "natural":
-            direction, cg_iters = natural_direction(self.policy, step.succ, step.mu, step.grads, step.w_next)
+            direction, cg_iters = natural_direction(self.policy, step.succ, step.mu, step.grads, step.w)
             step.info["cg_iterations"] = float(cg_iters)
             if self.critic.exact:
                 eta, J_new = self.line_search(direction, step.grads, step.objective)
                 step.info.update(step_size=eta, relative_decrease=(step.objective - J_new) / max(abs(J_new), 1e-300))
             else:
-                step.info.update(self.trust_region_step(direction, step, float(self.cfg.algo.lr)))
+                step.info["step_size"] = self.trust_region_step(direction, step, before, float(self.cfg.algo.lr))
         else:
             for p, g in zip(self.params, step.grads):
                 p.grad = g
             if self.cfg.algo.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.params, self.cfg.algo.grad_clip)
             self.optimizer.step()
+        self.last_step_kl = step.info["step_kl"] = self.step_kl(step, before)
         return {**scalars, **step.info}
+
+    def step_kl(self, step: GradientStep, before: torch.Tensor) -> float:
+        """How far the policy just moved: the μ-averaged KL(Π_old ‖ Π_new) over visited states."""
+        with torch.no_grad():
+            after = self.policy.log_prob(step.succ)
+        weights = step.mu / step.mu.sum()
+        return distributed.all_reduce_mean_scalar(float(weights @ step.succ.expect(torch.exp(before), before - after)))
 
     def edge_log_probs(self) -> torch.Tensor:
         with torch.no_grad():
@@ -134,7 +145,8 @@ class ActorCriticTrainer(Trainer):
         else:
             traj = self.collect(log_pi, iteration)
             self.samples += traj.num_transitions
-            info.update(self.critic.fit(self.critic_batch(traj, log_pi)))
+            reuse = self.last_step_kl <= float(self.cfg.critic.get("memory_max_kl", math.inf))
+            info.update(self.critic.fit(self.critic_batch(traj, log_pi), reuse=reuse))
             visitation = sampled_visitation(traj, self.formulation, self.gamma, self.problem.n)
             v = self.value_table()
             if self.formulation == "fe":
@@ -147,14 +159,14 @@ class ActorCriticTrainer(Trainer):
         if wd:
             grads = [g + wd * p.detach() for g, p in zip(grads, self.params)]
             if objective is not None:
-                objective += 0.5 * wd * sum(float((p * p).sum()) for p in self.params)
-        w_next = None   # the table closed form F⁻¹g = −w holds without a penalty only
+                objective += 0.5 * wd * sum(float((p.detach() ** 2).sum()) for p in self.params)
+        w = None   # the table closed form F⁻¹g = −w holds without a penalty only
         if getattr(self.policy, "is_tilted", False) and not wd:
             with torch.no_grad():
-                w_next = theorem8_w(self.policy.f(succ.next), v[succ.next], self.gbar,
-                                    self.problem.cost_type, self.problem.q[succ.next])
+                w = theorem8_w(self.policy.f(torch.arange(self.problem.n)), v, self.gbar,
+                               self.problem.cost_type, self.problem.q)
         info["grad_norm"] = math.sqrt(sum(float((g * g).sum()) for g in grads))
-        return GradientStep(grads, succ, visitation.weights, w_next, objective, info)
+        return GradientStep(grads, succ, visitation.weights, w, objective, info)
 
     def collect(self, log_pi: torch.Tensor, iteration: int) -> Trajectories:
         a = self.cfg.algo
@@ -186,29 +198,21 @@ class ActorCriticTrainer(Trainer):
             for p, d in zip(self.params, direction):
                 p.sub_(eta * d)
 
-    def trust_region_step(self, direction: list[torch.Tensor], step: GradientStep, eta: float,
-                          max_halvings: int = 20) -> dict[str, float]:
-        """θ ← θ − η d, halving η until the μ-averaged KL(Π_old ‖ Π_new) over the visited
-        states is at most ``algo.max_kl`` (a TRPO-style trust region: one bad critic fit
-        cannot throw the policy far)."""
+    def trust_region_step(self, direction: list[torch.Tensor], step: GradientStep, before: torch.Tensor,
+                          eta: float, max_halvings: int = 20) -> float:
+        """θ ← θ − η d, halving η until the step's KL (:meth:`step_kl`) is at most
+        ``algo.max_kl`` (a TRPO-style trust region: one bad critic fit cannot throw the
+        policy far). Returns the step size taken."""
         max_kl = self.cfg.algo.max_kl
         start = [p.detach().clone() for p in self.params]
-        with torch.no_grad():
-            old = self.policy.log_prob(step.succ)
-        weights = step.mu / step.mu.sum()
-        kl = 0.0
         for _ in range(max_halvings):
             with torch.no_grad():
                 for p, p0, d in zip(self.params, start, direction):
                     p.copy_(p0 - eta * d)
-                if max_kl is None:
-                    break
-                new = self.policy.log_prob(step.succ)
-                kl = float(weights @ step.succ.expect(torch.exp(old), old - new))
-            if kl <= max_kl:
+            if max_kl is None or self.step_kl(step, before) <= max_kl:
                 break
             eta *= 0.5
-        return {"step_size": eta, "step_kl": kl}
+        return eta
 
     def line_search(self, direction: list[torch.Tensor], grads: list[torch.Tensor], J: float,
                     c1: float = 1e-4, max_halvings: int = 30) -> tuple[float, float]:
@@ -233,7 +237,7 @@ class ActorCriticTrainer(Trainer):
     def exact_objective(self) -> float:
         J = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation, self.gamma).objective
         wd = float(self.cfg.algo.weight_decay)
-        return J + 0.5 * wd * sum(float((p * p).sum()) for p in self.params) if wd else J
+        return J + 0.5 * wd * sum(float((p.detach() ** 2).sum()) for p in self.params) if wd else J
 
     def lbfgs_step(self, iteration: int) -> dict[str, float]:
         info: dict[str, float] = {}
@@ -287,11 +291,13 @@ class ActorCriticTrainer(Trainer):
 
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
-                "optimizer": self.optimizer.state_dict() if self.optimizer else {}}
+                "optimizer": self.optimizer.state_dict() if self.optimizer else {},
+                "last_step_kl": self.last_step_kl}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["policy"])
         self.critic.load_state_dict(state["critic"])
+        self.last_step_kl = float(state["last_step_kl"])
         if self.optimizer:
             self.optimizer.load_state_dict(state["optimizer"])
 

@@ -119,10 +119,11 @@ class Trainer:
                     self.save()
                 if stop:
                     break
+            distributed.check_in_sync(self.parameters())
             self.save()
             metrics = {**self.final_metrics(), "iterations": self.iteration,
                        "samples": self.samples * self.world_size,
-                       "wall_time_s": self.wall_time_s + self._elapsed()}
+                       "wall_time_s": self.wall_time_s + self._elapsed(), "workers": self.world_size}
             if self.rank == 0:
                 write_json(os.path.join(self.run_dir, "metrics.json"), metrics)
             return metrics
