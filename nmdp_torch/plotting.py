@@ -19,9 +19,10 @@ def _grid_image(problem, values: torch.Tensor) -> np.ndarray:
 
 
 def plot_tabular_evaluation(problem, evaluation, optimum, traj, formulation: str, path: str,
-                            num_paths: int = 8) -> str:
-    """Grid worlds: learned v beside v*, with sampled trajectories drawn on both; other
-    problems: v against v* per state, and the visitation μ."""
+                            num_paths: int = 8, optimal_traj=None) -> str:
+    """Grid worlds: learned v beside v*, each with trajectories sampled from its own policy
+    (the same random numbers, so paths differ only where the policies do), and the learned
+    policy's visitation; other problems: v against v* per state, and the visitation μ."""
     v, v_star = evaluation.v, optimum.v
     if formulation == "ih":
         v_star = v_star - v_star.mean()
@@ -30,10 +31,12 @@ def plot_tabular_evaluation(problem, evaluation, optimum, traj, formulation: str
         fig, axes = plt.subplots(1, 3, figsize=(15, 4.8), constrained_layout=True)
         lo = float(min(v.min(), v_star.min()))
         hi = float(max(v.max(), v_star.max()))
-        for ax, vals, title in ((axes[0], v, "learned policy: v"), (axes[1], v_star, "optimal: v*")):
+        panels = ((axes[0], v, "learned policy: v", traj),
+                  (axes[1], v_star, "optimal policy: v*", optimal_traj if optimal_traj is not None else traj))
+        for ax, vals, title, paths in panels:
             im = ax.imshow(_grid_image(problem, vals), cmap="viridis", vmin=lo, vmax=hi)
             ax.set_title(title)
-            _draw_paths(ax, problem, traj, num_paths)
+            _draw_paths(ax, problem, paths, num_paths)
             _mark_goals(ax, problem)
             ax.set_xticks([]), ax.set_yticks([])
         fig.colorbar(im, ax=axes[:2], shrink=0.8, label="value")

@@ -155,11 +155,11 @@ class TabularProblem:
         if self.features is not None:
             rows = ~torch.isfinite(self.features).all(dim=1)
             _first_bad("features", rows, "has a non-finite entry")
-        # Terminal states are absorbing.
-        t = self.terminal
-        absorbing = (self.degree == 1) & (self.indices[self.indptr[:-1].clamp(max=max(self.nnz - 1, 0))]
-                                          == torch.arange(n))
-        _first_bad("terminal", t & ~absorbing, "is terminal but its P0 row is not absorbing (P0(x|x) = 1)")
+        # Terminal states are absorbing: their only successor is themselves.
+        first = self.indices[self.indptr[:-1].clamp(max=self.nnz - 1)]
+        absorbing = (self.degree == 1) & (first == torch.arange(n))
+        _first_bad("terminal", self.terminal & ~absorbing,
+                   "is terminal but its P0 row is not absorbing (P0(x|x) = 1)")
         if formulation is not None:
             validate_formulation(formulation, gamma)
             if formulation == "fe":

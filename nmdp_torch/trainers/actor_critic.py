@@ -320,7 +320,11 @@ class ActorCriticTrainer(Trainer):
                    "num_rollouts": int(eval_cfg.num_rollouts), "formulation": f}
         if f == "fe":
             metrics["exit_fraction"] = float(traj.exited.double().mean())
-        path = plot_tabular_evaluation(p, ev, self.optimum, traj, f, os.path.join(out_dir, "evaluation.png"))
+        best = None   # an NMDP's infimum is attained by no tilted policy: nothing to sample
+        if hasattr(self.optimum, "log_pi"):
+            best = sample_trajectories(p, self.optimum.log_pi, 8, horizon, f, generator(eval_cfg.seed, "eval"))
+        path = plot_tabular_evaluation(p, ev, self.optimum, traj, f, os.path.join(out_dir, "evaluation.png"),
+                                       optimal_traj=best)
         if path:
             metrics["figure"] = path
         return metrics
