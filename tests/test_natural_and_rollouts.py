@@ -107,3 +107,21 @@ def test_first_exit_rollouts_stop_at_terminals_and_are_reproducible():
     last = a.states[torch.arange(32), a.active.sum(1)]
     assert bool(p.terminal[last].all())
     assert not bool(p.terminal[a.states[:, :-1][a.active]].any())
+
+
+def test_policy_kl_expectation_and_sampling_are_batched_and_exact():
+    from nmdp_torch.exact.evaluation import kl_per_state
+    p = random_graph(20, 3, seed=2, formulation="ih")
+    pol = TiltedPolicy(TableTilt(p.n))
+    with torch.no_grad():
+        pol.tilt.f.copy_(torch.randn(p.n, generator=torch.Generator().manual_seed(5), dtype=torch.float64))
+    succ = p.successors()
+    assert torch.allclose(pol.kl(succ), kl_per_state(p, pol.log_prob(succ)), atol=1e-14)
+    h = torch.randn(p.n, dtype=torch.float64)
+    dense = torch.zeros(p.n, p.n, dtype=torch.float64)
+    dense[p.edge_row, p.indices] = torch.exp(pol.log_prob(succ))
+    assert torch.allclose(pol.expect(succ, h[succ.next]), dense @ h, atol=1e-14)
+    states = torch.tensor([3] * 40000)
+    draws = pol.sample(p.successors(states), torch.Generator().manual_seed(0))
+    freq = torch.bincount(draws, minlength=p.n).double() / draws.numel()
+    assert torch.allclose(freq, dense[3], atol=0.01)

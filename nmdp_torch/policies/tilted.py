@@ -68,7 +68,28 @@ class LookupFeatures(nn.Module):
         return self.table[states]
 
 
-class TiltedPolicy(nn.Module):
+class SuccessorPolicy(nn.Module):
+    """What every policy over a :class:`Successors` set offers, batched over its sources."""
+
+    def log_prob(self, succ: Successors) -> torch.Tensor:
+        raise NotImplementedError
+
+    def expect(self, succ: Successors, h: torch.Tensor) -> torch.Tensor:
+        """Π[h](x) = Σ_{x'} Π(x'|x) h(x') for every source x (``h`` given per candidate)."""
+        return succ.expect(torch.exp(self.log_prob(succ)), h)
+
+    def kl(self, succ: Successors) -> torch.Tensor:
+        """KL(Π(·|x) ‖ P0(·|x)) for every source x (self-normalised on drawn candidates)."""
+        log_pi = self.log_prob(succ)
+        return succ.expect(torch.exp(log_pi), log_pi - succ.log_base)
+
+    @torch.no_grad()
+    def sample(self, succ: Successors, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One next state per source, drawn from Π."""
+        return succ.next[succ.sample(self.log_prob(succ), generator)]
+
+
+class TiltedPolicy(SuccessorPolicy):
     """Π_θ(x'|x) ∝ P0(x'|x) exp(−f_θ(x'))."""
 
     is_tilted = True
@@ -87,7 +108,7 @@ class TiltedPolicy(nn.Module):
     forward = log_prob
 
 
-class EdgeLogitPolicy(nn.Module):
+class EdgeLogitPolicy(SuccessorPolicy):
     """Π_θ(x'|x) ∝ P0(x'|x) exp(−θ_{x→x'}): one logit per transition of a table.
 
     A policy that is *not* a state tilt, so Theorem 8 does not apply and Theorems 5–7
