@@ -36,6 +36,53 @@ class ActorCriticConfig:
     target_gap: Optional[float] = None  # stop early once the exact relative gap is below this
 
 
+class LDSBackend(str, Enum):
+    auto = "auto"       # sparse for large systems with a sparse closed loop A + BK, else dense
+    dense = "dense"
+    sparse = "sparse"
+
+
+class LDSBaseline(str, Enum):
+    loo = "loo"         # leave-one-out mean (unbiased)
+    mean = "mean"
+    none = "none"
+
+
+class LDSSampledOptimizer(str, Enum):
+    adam = "adam"
+    sgd = "sgd"
+
+
+@dataclass
+class AnalyticConfig:
+    """L-BFGS (strong-Wolfe line search) on the exact expected cost of an LDS; one
+    iteration per train step (paper §5.2: the analytic NMDP-REINFORCE gradient)."""
+    name: str = "analytic"
+    iterations: int = 500          # the most L-BFGS iterations
+    history_size: int = 50
+    max_eval: int = 25             # cost evaluations allowed per iteration (line search)
+    lr: float = 1.0                # initial step of each line search
+    tolerance_grad: float = 1e-9   # stop when max |∂J/∂K| falls below this
+    tolerance_change: float = 1e-13  # ... or when an iteration lowers J by less than this × max(1, |J|)
+    backend: LDSBackend = LDSBackend.auto
+
+
+@dataclass
+class NMDPReinforceLDSConfig:
+    """Sampled NMDP-REINFORCE (Theorem 1) on an LDS, to compare with algo=analytic."""
+    name: str = "nmdp_reinforce_lds"
+    iterations: int = 300
+    num_rollouts: int = 256        # trajectories per iteration (per worker under torchrun)
+    optimizer: LDSSampledOptimizer = LDSSampledOptimizer.adam
+    lr: float = 0.02
+    baseline: LDSBaseline = LDSBaseline.loo
+    causal: bool = True
+    eval_every: int = 1            # iterations between exact evaluations of the current gains
+    backend: LDSBackend = LDSBackend.auto
+
+
 SCHEMAS = {
     "actor_critic": ActorCriticConfig,
+    "analytic": AnalyticConfig,
+    "nmdp_reinforce_lds": NMDPReinforceLDSConfig,
 }

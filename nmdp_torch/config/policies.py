@@ -36,8 +36,18 @@ class EdgePolicyConfig:
     name: str = "edge"
 
 
+@dataclass
+class GainsPolicyConfig:
+    """Linear feedback u_t = K_t x_t on a linear dynamical system (problem=lds*)."""
+    name: str = "gains"
+    shared: bool = False                  # one K for all t instead of K_0 … K_{T−1}
+    masked: bool = True                   # keep the problem's sparsity mask (false: centralised)
+    init: float = 0.0                     # initial value of every free gain entry
+
+
 SCHEMAS = {
     "table": TablePolicyConfig,
     "mlp": MLPPolicyConfig,
     "edge": EdgePolicyConfig,
+    "gains": GainsPolicyConfig,
 }

@@ -62,8 +62,49 @@ class LMDPFileProblemConfig:
     cost_type: CostType = CostType.lmdp
 
 
+@dataclass
+class LDSScalarProblemConfig:
+    """The paper's scalar LDS (§5.2): x_{t+1} = θ_t x_t + ε_t, cost 1 − exp(−x_T²/2) + λ Σ_t (θ_t − 1)²."""
+    name: str = "lds"
+    x0: float = 3.0                       # mean of x_0
+    x0_std: float = 0.0                   # standard deviation of x_0
+    horizon: int = 10                     # T
+    lam: float = 0.1                      # λ
+    noise_std: float = 1.0                # ε ~ N(0, noise_std²)
+
+
+@dataclass
+class LDSRingProblemConfig:
+    """A ring of n agents, x_i' = a x_i + c (x_{i−1} + x_{i+1}) + [i actuated] (u_i + ε_i),
+    quadratic cost. The defaults are strongly coupled (spectral radius a + 2c = 2) and
+    under-actuated, so nearest-neighbour gains fall visibly short of centralised Riccati."""
+    name: str = "lds_ring"
+    n: int = 10
+    horizon: int = 50
+    self_coupling: float = 1.0            # a
+    neighbour_coupling: float = 0.5       # c
+    actuated_every: int = 2               # every k-th agent has an actuator
+    mask_radius: Optional[int] = 1        # an actuator sees agents within this ring distance; null: all
+    noise_std: float = 0.1                # actuator noise standard deviation
+    m0_std: float = 1.0                   # x_0's mean is drawn once from N(0, m0_std² I) ...
+    s0_std: float = 0.1                   # ... and x_0 ~ N(m0, s0_std² I)
+    state_cost: float = 1.0               # q in q ‖x_t‖²
+    control_cost: float = 1.0             # r in r ‖u_t‖²
+    terminal_cost: float = 1.0            # q_T in q_T ‖x_T‖²
+    seed: int = 0                         # for m0
+
+
+@dataclass
+class LDSFileProblemConfig:
+    name: str = "lds_file"
+    path: str = MISSING                   # a .npz in the format of docs/lds.md
+
+
 SCHEMAS = {
     "grid": GridProblemConfig,
     "random_graph": RandomGraphProblemConfig,
     "lmdp_file": LMDPFileProblemConfig,
+    "lds": LDSScalarProblemConfig,
+    "lds_ring": LDSRingProblemConfig,
+    "lds_file": LDSFileProblemConfig,
 }

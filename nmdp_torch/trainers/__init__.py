@@ -15,6 +15,8 @@ from .base import Trainer
 #: algo name -> "module:Class"
 TRAINERS = {
     "actor_critic": "nmdp_torch.trainers.actor_critic:ActorCriticTrainer",
+    "analytic": "nmdp_torch.trainers.lds:AnalyticLDSTrainer",
+    "nmdp_reinforce_lds": "nmdp_torch.trainers.lds:SampledLDSTrainer",
 }
 
 

@@ -1,0 +1,3 @@
+defaults:
+  - /schema/policy@_here_: gains
+  - _self_
