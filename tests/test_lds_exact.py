@@ -120,7 +120,8 @@ def test_scalar_example_matches_independent_closed_form():
 
 
 def test_sandwich_gradcheck():
-    """The sparse M S Mᵀ autograd Function (used for F S Fᵀ) passes gradcheck, rectangular M too."""
+    """The sparse M S Mᵀ + C autograd Function (used for F S Fᵀ + BΣBᵀ) passes gradcheck,
+    rectangular M too, under its contract: S symmetric, a symmetric gradient flowing back."""
     g = torch.Generator().manual_seed(4)
     for shape, rows, cols in [((5, 5), [0, 0, 1, 2, 3, 4, 4], [0, 3, 1, 2, 3, 0, 4]),
                               ((3, 5), [0, 0, 1, 2, 2], [1, 4, 2, 0, 3])]:
@@ -128,8 +129,10 @@ def test_sandwich_gradcheck():
         values = torch.randn(len(rows), dtype=DTYPE, generator=g, requires_grad=True)
         X = torch.randn(5, 5, dtype=DTYPE, generator=g, requires_grad=True)
         weight = torch.randn(shape[0], shape[0], dtype=DTYPE, generator=g)
-        f = lambda v, X: (op.sandwich(v, X + X.T) * weight).sum()  # noqa: E731  (S symmetric)
+        C = torch.randn(shape[0], shape[0], dtype=DTYPE, generator=g)
+        f = lambda v, X: (op.sandwich(v, X + X.T, C + C.T) * (weight + weight.T)).sum()  # noqa: E731
         assert torch.autograd.gradcheck(f, (values, X))
+        assert torch.allclose(op.sandwich(values, X + X.T, C), op.dense(values) @ (X + X.T) @ op.dense(values).T + C)
 
 
 def test_sparse_backend_matches_dense():

@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_dir
 from scipy import optimize
 
 from nmdp_torch import config
-from nmdp_torch.errors import ProblemError
+from nmdp_torch.errors import ConfigError, ProblemError
 from nmdp_torch.problems.lds import load_lds_file
 from nmdp_torch.trainers import build_trainer
 
@@ -141,3 +141,16 @@ def test_gaussian_cost_file_with_mask_loads(tmp_path):
                         mask=np.array([[1, 1, 0, 0], [0, 0, 1, 1]]))
     problem = load_lds_file(path)
     assert problem.quadratic_costs() is None and problem.gain_pattern().nnz == 4
+
+
+def test_riccati_init(tmp_path):
+    """policy.riccati_init starts from the centralised gains (truncated to the mask)."""
+    ring = ["problem=lds_ring", "problem.n=6", "problem.horizon=8", "policy.riccati_init=true"]
+    free = build_trainer(make_cfg(*ring, "policy.masked=false"), str(tmp_path / "free"))
+    assert float(free.exact.cost(free.policy.values.detach())) == pytest.approx(free.optimum, rel=1e-12)
+    masked, metrics = fit(tmp_path, *ring, name="masked")
+    start = build_trainer(make_cfg(*ring), str(tmp_path / "start"))
+    assert torch.equal(start.policy.values, start.policy.pattern.values(start.riccati.K))
+    assert metrics["objective"] < float(start.exact.cost(start.policy.values.detach()))
+    with pytest.raises(ConfigError):
+        build_trainer(make_cfg("problem=lds", "policy.riccati_init=true"), str(tmp_path / "scalar"))

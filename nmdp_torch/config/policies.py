@@ -43,6 +43,7 @@ class GainsPolicyConfig:
     shared: bool = False                  # one K for all t instead of K_0 … K_{T−1}
     masked: bool = True                   # keep the problem's sparsity mask (false: centralised)
     init: float = 0.0                     # initial value of every free gain entry
+    riccati_init: bool = False            # start from the centralised Riccati gains on the mask (quadratic costs)
 
 
 SCHEMAS = {

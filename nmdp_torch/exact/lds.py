@@ -75,41 +75,61 @@ class SparseOperator:
         """M x, differentiable in values and x (vector-sized work, plain autograd)."""
         return x.new_zeros(self.shape[0]).index_add(0, self.rows, values * x[self.cols])
 
-    def sandwich(self, values: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
-        """M S Mᵀ for a symmetric S, differentiable in values and S."""
-        return _Sandwich.apply(values, self, S)
+    def sandwich(self, values: torch.Tensor, S: torch.Tensor, C: torch.Tensor | None = None) -> torch.Tensor:
+        """M S Mᵀ (+ C) for a symmetric S, differentiable in values and S. The gradient
+        flowing back into it must be symmetric (see :class:`_Sandwich`)."""
+        return _Sandwich.apply(values, self, S, C)
 
 
 class _Sandwich(torch.autograd.Function):
-    """Y = M S Mᵀ with M sparse (fixed pattern, values differentiable) and S dense symmetric.
+    """Y = M S Mᵀ + C with M sparse (fixed pattern, values differentiable), S dense symmetric
+    and C a constant (the noise covariance BΣBᵀ).
 
-    Backward, with Ȳs = Ȳ + Ȳᵀ: ∂/∂M = Ȳs M S, needed only at M's pattern (a sampled dense
-    product, SDDMM); ∂/∂S = ½ Mᵀ Ȳs M, symmetric (only the symmetric part of Ȳ matters, as
-    every perturbation of a covariance is symmetric). Saves only S, which the propagation
-    keeps anyway, and recomputes M S.
+    Forward: G = M S, then Y = M Gᵀ (Gᵀ = S Mᵀ made contiguous once). Backward: Y is a
+    covariance, so only the symmetric part of Ȳ matters (every perturbation of Y is
+    symmetric), and every consumer of a covariance passes back a symmetric Ȳ (the next
+    sandwich, the gathers at symmetric cost matrices, and the Gaussian terms, which
+    symmetrize theirs: ``_symmetric_grad``). Then ∂/∂M = 2 Ȳ M S = 2 Ȳ G, needed only at
+    M's pattern (a sampled dense product, SDDMM), and ∂/∂S = Mᵀ Ȳ M, symmetric again.
+    Saves Gᵀ (one n × n array per step, as S itself would be). ``test_sandwich_gradcheck``
+    and the sparse-vs-dense test check all of it.
     """
 
     @staticmethod
-    def forward(ctx, values, op: SparseOperator, S):
-        G = op.mm(values, S)                                # M S
-        Y = op.mm(values, G.mT)                             # M (M S)ᵀ = M S Mᵀ
+    def forward(ctx, values, op: SparseOperator, S, C):
+        Gt = op.mm(values, S).mT.contiguous()              # (M S)ᵀ
         ctx.op = op
-        ctx.save_for_backward(values, S)
-        return Y
+        ctx.save_for_backward(values, Gt)
+        Y = op.mm(values, Gt)                              # M (M S)ᵀ = M S Mᵀ, a fresh array
+        return Y if C is None else Y.add_(C)
 
     @staticmethod
     def backward(ctx, Y_bar):
-        values, S = ctx.saved_tensors
+        values, Gt = ctx.saved_tensors
         op: SparseOperator = ctx.op
-        Ys = Y_bar + Y_bar.mT
         d_values = d_S = None
-        if ctx.needs_input_grad[0]:
-            G = op.mm(values, S)                                                 # M S
-            d_values = torch.sparse.sampled_addmm(op.zeros, Ys, G).values()      # (Ȳs M S) at M's pattern
+        if ctx.needs_input_grad[0]:     # (2 Ȳ G)[r, c] at M's pattern; G as a transposed view is the fast layout
+            d_values = torch.sparse.sampled_addmm(op.zeros, Y_bar, Gt.mT, alpha=2.0).values()
         if ctx.needs_input_grad[2]:
-            H = op.mm(values, Ys, transpose=True)                                # Mᵀ Ȳs
-            d_S = 0.5 * op.mm(values, H.mT, transpose=True)                      # ½ Mᵀ (Ȳs M)
-        return d_values, None, d_S
+            H = op.mm(values, Y_bar, transpose=True)                             # Mᵀ Ȳ
+            d_S = op.mm(values, H.mT, transpose=True)                            # Mᵀ (Ȳ M)
+        return d_values, None, d_S, None
+
+
+class _SymmetricGrad(torch.autograd.Function):
+    """Identity whose backward symmetrizes the gradient: ½ (Ḡ + Ḡᵀ)."""
+
+    @staticmethod
+    def forward(ctx, S):
+        return S.view_as(S)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return 0.5 * (grad + grad.mT)
+
+
+def _symmetric_grad(S: torch.Tensor) -> torch.Tensor:
+    return _SymmetricGrad.apply(S) if S.requires_grad else S
 
 
 def _crow(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
@@ -181,6 +201,7 @@ def gaussian_envelope_expectation(term: StateTerm, env: _Envelope, quad: _Quadra
     m' = m − S L M⁻¹ Lᵀ d and S' = S − S L M⁻¹ Lᵀ S; the polynomial's expectation under
     N(m', S') is m'ᵀPm' + tr(PS') + pᵀm' + p0.
     """
+    S = _symmetric_grad(S)      # its gradient feeds the covariance propagation (see _Sandwich)
     d = m if term.center is None else m - term.center
     LtS = env.lt(S)                                          # Lᵀ S   (r × n)
     M = torch.eye(env.rank, dtype=S.dtype) + env.right(LtS)
@@ -299,7 +320,7 @@ class ExactLDS:
             F = self.problem.A + self.problem.B @ self.pattern.dense(k)
             return F @ m, F @ S @ F.T + self.noise_cov
         f = self.A_values.index_add(0, self.pair_pos, self.pair_B * k[self.pair_gain])
-        return self.F.matvec(f, m), self.F.sandwich(f, S) + self.noise_cov
+        return self.F.matvec(f, m), self.F.sandwich(f, S, self.noise_cov)
 
     def gain(self, values: torch.Tensor, t: int) -> torch.Tensor:
         return values[t if values.shape[0] > 1 else 0]

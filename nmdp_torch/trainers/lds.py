@@ -57,6 +57,12 @@ class LDSTrainer(Trainer):
         self.riccati = riccati(self.problem)               # None unless the cost is quadratic
         unconstrained = self.policy.pattern.is_full and not self.policy.shared
         self.optimum = self.riccati.cost if self.riccati is not None and unconstrained else None
+        if pc.riccati_init:
+            if self.riccati is None:
+                raise ConfigError("policy.riccati_init needs a quadratic cost (no Riccati solution here)")
+            K = self.riccati.K.mean(0, keepdim=True) if self.policy.shared else self.riccati.K
+            with torch.no_grad():       # truncate the centralised gains to the mask
+                self.policy.values.copy_(self.policy.pattern.values(K))
         self.last_cost = math.nan
         self.last_grad_norm = math.nan
 
@@ -101,15 +107,20 @@ class LDSTrainer(Trainer):
         pb = self.problem
         values = self.policy.values.detach()
         cost = float(self.exact.cost(values))
-        # Monte Carlo check of the exact cost with the evaluation seed.
+        # Monte Carlo check of the exact cost with the evaluation seed, in chunks (n may be large).
         gen = generator(int(eval_cfg.seed), "eval")
         num = int(eval_cfg.num_rollouts)
+        chunk = max(1, min(num, 10_000_000 // (pb.n * (pb.horizon + 1))))
+        totals, shown = [], None
         with torch.no_grad():
-            xs = sample_trajectories(pb, self.policy.dense(), num, gen)
-            total = sampled_total_cost(pb, self.policy, xs)
+            for start in range(0, num, chunk):
+                xs = sample_trajectories(pb, self.policy.dense(), min(chunk, num - start), gen)
+                totals.append(sampled_total_cost(pb, self.policy, xs))
+                shown = xs[:20] if shown is None else shown
+        total = torch.cat(totals)
         mc, se = float(total.mean()), float(total.std() / math.sqrt(num))
         means, stds = self.exact.moments(values)
-        plot_state_band(os.path.join(out_dir, "state.png"), pb, means, stds, xs[: min(num, 20)])
+        plot_state_band(os.path.join(out_dir, "state.png"), pb, means, stds, shown)
         plot_gains(os.path.join(out_dir, "gains.png"), pb, self.policy,
                    self.riccati.K if self.riccati is not None else None)
         out = {"objective": cost, "optimum": self.optimum, "mc_cost": mc, "mc_stderr": se,
@@ -311,7 +322,8 @@ def plot_state_band(path: str, problem, means: torch.Tensor, stds: torch.Tensor,
 
 def plot_gains(path: str, problem, policy: LinearGains, riccati_gains: torch.Tensor | None) -> None:
     """The learned gains: lines over time for small systems (θ_t for the scalar example), heat
-    maps of K_0 (and of the centralised Riccati K_0 beside it, when known) for large ones."""
+    maps (symmetric log colour scale) of K_0 and of the centralised Riccati K_0 beside it, when
+    known, for large ones."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -338,10 +350,11 @@ def plot_gains(path: str, problem, policy: LinearGains, riccati_gains: torch.Ten
         if riccati_gains is not None:
             panels.append(("centralised Riccati K_0", riccati_gains[0]))
         fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.5), squeeze=False)
+        from matplotlib.colors import SymLogNorm
         vmax = max(float(M.abs().max()) for _, M in panels) or 1.0
+        norm = SymLogNorm(linthresh=1e-3 * vmax, vmin=-vmax, vmax=vmax)   # shows the small far-off entries
         for ax, (title, M) in zip(axes[0], panels):
-            im = ax.imshow(M.numpy(), cmap="RdBu_r", vmin=-vmax, vmax=vmax, aspect="auto",
-                           interpolation="nearest")
+            im = ax.imshow(M.numpy(), cmap="RdBu_r", norm=norm, aspect="auto", interpolation="nearest")
             ax.set_title(title)
             ax.set_xlabel("state j")
             ax.set_ylabel("actuator a")
