@@ -152,6 +152,8 @@ def sampled_table(sampled_iterations) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="smoke run: small sizes, few iterations")
+    parser.add_argument("--out", help="where to write the JSON (default benchmarks/results/lds.json, "
+                                      "lds_quick.json with --quick)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.quick:
@@ -192,7 +194,7 @@ def main() -> None:
           f"{s['sampled_iterations_to_1e-2']} iterations, within 0.1% after {s['sampled_iterations_to_1e-3']}; "
           f"mean gap over the last 20 of {s['sampled_iterations']}: {s['sampled_final_gap_mean_last20']:.3%} "
           f"({s['sampled_wall_time_s']:.1f}s)")
-    out = os.path.join(ROOT, "benchmarks", "results", "lds_quick.json" if args.quick else "lds.json")
+    out = args.out or os.path.join(ROOT, "benchmarks", "results", "lds_quick.json" if args.quick else "lds.json")
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
         json.dump(results, f, indent=2)

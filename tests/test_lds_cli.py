@@ -68,3 +68,14 @@ def test_non_psd_sigma_is_one_line_exit_2(tmp_path):
     errors = [line for line in res.stderr.splitlines() if line.startswith("error:")]
     assert "Traceback" not in res.stderr
     assert len(errors) == 1 and "Sigma" in errors[0] and "positive semi-definite" in errors[0], res.stderr
+
+
+@pytest.mark.slow          # ~10 s alone; kept out of the default budget
+def test_benchmark_quick(tmp_path):
+    out = tmp_path / "lds.json"
+    res = run("benchmarks/lds.py", "--quick", f"--out={out}")
+    assert res.returncode == 0, res.stderr
+    results = json.loads(out.read_text())
+    assert [r["n"] for r in results["scale"]] == [10, 50]
+    assert all(r["gap_to_riccati"] > 0 for r in results["scale"])
+    assert "1. ring, masked" in res.stdout

@@ -63,7 +63,7 @@ def test_analytic_reaches_riccati(tmp_path):
 def test_masked_gains_have_a_visible_gap_to_riccati(tmp_path):
     """On the strongly coupled, under-actuated ring (the lds_ring defaults), nearest-neighbour
     gains converge, from two different starts, to the same cost, visibly above the centralised
-    Riccati bound; lifting the mask reaches the bound."""
+    Riccati bound (that lifting the mask reaches the bound is test_analytic_reaches_riccati)."""
     ring = ["problem=lds_ring", "problem.n=10", "problem.horizon=12"]
     trainer, metrics = fit(tmp_path, *ring)
     assert trainer.problem.p == 5 and metrics["optimum"] is None and metrics["masked"]
@@ -71,9 +71,6 @@ def test_masked_gains_have_a_visible_gap_to_riccati(tmp_path):
     assert metrics["gap_to_riccati"] > 0.01
     _, other_start = fit(tmp_path, *ring, "policy.init=-0.3", name="other")
     assert other_start["objective"] == pytest.approx(metrics["objective"], rel=1e-8)
-    _, free = fit(tmp_path, *ring, "policy.masked=false", name="free")
-    assert free["optimum"] == pytest.approx(metrics["riccati_lower_bound"])
-    assert free["relative_gap"] <= 1e-8
 
 
 def test_scalar_example_reaches_its_optimum(tmp_path):
@@ -154,3 +151,12 @@ def test_riccati_init(tmp_path):
     assert metrics["objective"] < float(start.exact.cost(start.policy.values.detach()))
     with pytest.raises(ConfigError):
         build_trainer(make_cfg("problem=lds", "policy.riccati_init=true"), str(tmp_path / "scalar"))
+
+
+def test_shared_gains(tmp_path):
+    """One K for all t: optimum is null, the cost stays above Riccati, the gradient vanishes."""
+    trainer, metrics = fit(tmp_path, "problem=lds_ring", "problem.n=6", "problem.horizon=8", "policy.shared=true",
+                           "policy.masked=false")
+    assert trainer.policy.values.shape == (1, trainer.problem.p * trainer.problem.n)
+    assert metrics["shared_gains"] and metrics["optimum"] is None and metrics["relative_gap"] is None
+    assert metrics["gap_to_riccati"] > 0 and metrics["grad_max"] < 1e-5

@@ -328,7 +328,9 @@ def load_lds_file(path: str) -> LDSProblem:
         return t
 
     T_arr = arrays["T"]
-    if T_arr.size != 1 or not np.issubdtype(T_arr.dtype, np.integer) or int(T_arr.reshape(())) < 1:
+    integral = T_arr.size == 1 and (np.issubdtype(T_arr.dtype, np.integer) or (
+        np.issubdtype(T_arr.dtype, np.floating) and float(T_arr.reshape(())).is_integer()))
+    if not integral or int(T_arr.reshape(())) < 1:
         raise ProblemError("T", f"must be one positive integer, got {T_arr.reshape(-1)[:3]} (dtype {T_arr.dtype})")
     T = int(T_arr.reshape(()))
     A, B, Sigma, m0, S0 = real("A", 2), real("B", 2), real("Sigma", 2), real("m0", 1), real("S0", 2)
