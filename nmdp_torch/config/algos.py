@@ -38,19 +38,19 @@ class ActorCriticConfig:
     target_gap: Optional[float] = None  # stop early once the exact relative gap is below this
 
 
-class LDSBackend(str, Enum):
+class LDSBackend(StrEnum):
     auto = "auto"       # sparse for large systems with a sparse closed loop A + BK, else dense
     dense = "dense"
     sparse = "sparse"
 
 
-class LDSBaseline(str, Enum):
+class LDSBaseline(StrEnum):
     loo = "loo"         # leave-one-out mean (unbiased)
     mean = "mean"
     none = "none"
 
 
-class LDSSampledOptimizer(str, Enum):
+class LDSSampledOptimizer(StrEnum):
     adam = "adam"
     sgd = "sgd"
 
