@@ -59,12 +59,15 @@ def test_z_space_matches_log_space_newton():
     assert torch.allclose(newton.v, z.v, rtol=1e-10, atol=1e-10)
 
 
-def test_underflowing_desirability_falls_back_to_log_space():
-    # v of several hundred nats: z = e^{-v} underflows, the log-space Newton solve does not
+def test_underflowing_desirability_is_solved_by_scaling():
+    # v of several hundred nats: plain z = e^{-v} underflows; the scaled z solve does not,
+    # and agrees with log-space Newton from the passive policy
     p = grid_world(3, 200, step_cost=3.0, formulation="fe").validate("fe")
     sol = lmdp.solve(p, "fe")
-    assert sol.method == "newton" and float(sol.v.max()) > 745
-    assert lmdp.bellman_residual(p, sol.v, "fe").abs().max() <= 1e-10 * float(sol.v.max())
+    assert sol.method.startswith("scaled-z-solve") and float(sol.v.max()) > 745
+    assert lmdp.bellman_residual(p, sol.v, "fe").abs().max() <= 1e-12 * float(sol.v.max())
+    newton = lmdp._newton(p, "fe", None, lmdp._passive_value(p, "fe", None), 1e-13, 100, "newton")
+    assert torch.allclose(newton.v, sol.v, rtol=1e-11)
 
 
 @pytest.mark.parametrize("form", FORMS)

@@ -25,7 +25,11 @@ class SparseSystem:
 
     def _factor(self):
         if self._lu is None:
-            self._lu = spl.splu(self.A.tocsc(), permc_spec="COLAMD")
+            # Every system here is a nonsingular M-matrix (I − γΠ, I − Π_NN and their scaled
+            # and pinned variants): elimination on the diagonal is stable for it, and unlike
+            # row pivoting it keeps the *componentwise* accuracy that solutions spanning
+            # hundreds of orders of magnitude (z = e^{−v}) need.
+            self._lu = spl.splu(self.A.tocsc(), permc_spec="COLAMD", diag_pivot_thresh=0.0)
         return self._lu
 
     def solve(self, b: np.ndarray, transpose: bool = False) -> np.ndarray:

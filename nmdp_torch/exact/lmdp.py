@@ -90,42 +90,133 @@ def solve(problem: TabularProblem, formulation: str, gamma: float | None = None,
 
 
 def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
-    """First exit in z space: one sparse linear solve. Falls back to Newton if z underflows."""
+    """First exit in z space: one sparse linear solve, kept representable by scaling.
+
+    z = e^{−v} spans e^{−(thousands)} on large problems and underflows. Writing z = e^{−s} y
+    with a guess s ≈ v is a diagonal similarity of the same linear system,
+        (I − diag(e^{s−q}) P0_NN diag(e^{−s})) y_N = e^{s−q} ⊙ (P0_N𝒯 e^{−q_𝒯}),
+    whose entries e^{s_i − q_i − s_j} P0_ij stay O(1) when neighbouring guesses are close, and
+    whose solution y = e^{s−v} stays representable when s is within a few hundred nats of v
+    (the LU keeps diagonal pivots, so tiny components keep their relative accuracy).
+    Guesses tried: s = 0 (the plain z solve); the cheapest deterministic path costs scaled to
+    match v where the plain solve was representable; then log-space Newton iterates.
+    """
+    zero = torch.zeros_like(problem.q)
+    v, partial = _fe_scaled_solve(problem, zero)
+    if v is not None:
+        return v, "z-linear-solve"
+    # Where z was representable (near the exits) v is exact; fit the path costs to it there,
+    # v ≈ α · path, and use α · path as the guess everywhere.
+    path = _path_value(problem, problem.terminal.numpy())
+    ok = torch.isfinite(partial) & (path > 1.0) & ~problem.terminal
+    alpha = float((partial[ok] * path[ok]).sum() / (path[ok] ** 2).sum()) if bool(ok.any()) else 1.0
+    guess = alpha * path
+    for newton_steps in range(8):
+        v, _ = _fe_scaled_solve(problem, guess)
+        if v is not None:
+            return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "")
+        guess = evaluate_policy(problem, tilted_log_pi(problem, guess), "fe", visitation=False).v
+    return guess, "newton"
+
+
+def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """v from the scaled z system with guess ``s`` (see :func:`_fe_z`): (v, v) if y stayed
+    representable, else (None, v with NaN where y did not)."""
     N = problem.nonterminal.numpy()
     T = np.flatnonzero(problem.terminal.numpy())
     P = problem.scipy_P0()
-    q = problem.q.numpy()
-    eq = np.exp(-q[N])
-    A = sp.identity(N.size, format="csr") - sp.diags(eq) @ P[N][:, N]
-    b = eq * (P[N][:, T] @ np.exp(-q[T]))
-    z = SparseSystem(A).solve(b)
+    q, sv = problem.q.numpy(), s.numpy()
+    PN = P[N]
+    PNN = PN[:, N].tocoo()
+    sN, qN = sv[N], q[N]
     v = problem.q.clone()
-    if np.all(z > Z_MIN):
-        v[torch.from_numpy(N)] = torch.from_numpy(-np.log(z))
-        return v, "z-linear-solve"
-    # Underflow: start Newton from the cheapest deterministic paths instead.
-    return _path_value(problem, problem.terminal.numpy()), "newton"
+    with np.errstate(over="ignore", under="ignore"):
+        scaled = PNN.data * np.exp(sN[PNN.row] - qN[PNN.row] - sN[PNN.col])
+        PNT = PN[:, T].tocoo()
+        b = np.zeros(N.size)
+        np.add.at(b, PNT.row, PNT.data * np.exp(sN[PNT.row] - qN[PNT.row] - q[T][PNT.col]))
+    if not (np.all(np.isfinite(scaled)) and np.all(np.isfinite(b))):
+        v[torch.from_numpy(N)] = float("nan")
+        return None, v
+    A = sp.identity(N.size, format="csr") - sp.csr_matrix((scaled, (PNN.row, PNN.col)), shape=(N.size, N.size))
+    y = SparseSystem(A).solve(b)
+    good = np.isfinite(y) & (y > Z_MIN) & (y < 1.0 / Z_MIN)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vN = np.where(good, sN - np.log(np.where(good, y, 1.0)), np.nan)
+    v[torch.from_numpy(N)] = torch.from_numpy(vN)
+    return (v if good.all() else None), v
 
 
 def _ih_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
-    """Average cost in z space: principal eigenvector of diag(e^{−q}) P0."""
-    G = (sp.diags(np.exp(-problem.q.numpy())) @ problem.scipy_P0()).tocsr()
-    n = problem.n
-    z = None
-    if n <= 2:
-        w, V = np.linalg.eig(G.toarray())
-        z = np.abs(np.real(V[:, np.argmax(np.real(w))]))
-    else:
-        try:
-            w, V = spl.eigs(G, k=1, which="LR", v0=np.ones(n), tol=1e-14, maxiter=20 * n)
-            z = np.abs(np.real(V[:, 0]))
-        except spl.ArpackNoConvergence:
-            z = None
-    if z is not None and np.all(z > Z_MIN * z.max()):
-        v = -np.log(z / z.max())
-        return torch.from_numpy(v), "eigenvector"
+    """Average cost in z space: the principal eigenvector of G = diag(e^{−q}) P0, by inverse
+    iteration, kept representable by the same diagonal scaling as :func:`_fe_z` (the
+    eigenvector of diag(e^{s}) G diag(e^{−s}) is y = e^{s} z, same eigenvalue)."""
+    zero = torch.zeros_like(problem.q)
+    # A few iterations settle the large components; if the rest underflow or are still
+    # moving, fit the scaling to what settled.
+    v, partial, sigma = _ih_scaled_eigenvector(problem, zero, max_iterations=15)
+    if v is not None:
+        return v, "eigenvector"
     q = problem.q.numpy()
-    return _path_value(problem, q == q.min()), "newton"
+    path = _path_value(problem, q == q.min())
+    ok = torch.isfinite(partial) & (path > 1.0)
+    alpha = float((partial[ok] * path[ok]).sum() / (path[ok] ** 2).sum()) if bool(ok.any()) else 1.0
+    v, _, _ = _ih_scaled_eigenvector(problem, alpha * path, sigma=sigma)
+    if v is not None:
+        return v, "scaled-eigenvector"
+    return path, "newton"
+
+
+def _ih_scaled_eigenvector(problem: TabularProblem, s: torch.Tensor, max_iterations: int = 200,
+                           sigma: float | None = None):
+    """(v, v) from the principal eigenvector of the scaled G' = diag(e^{s}) G diag(e^{−s}),
+    or (None, v with NaN where the eigenvector left the representable range) if it
+    underflows or has not converged within ``max_iterations``.
+
+    Noda's iteration: inverse iteration with the shift σ = max_i (G'y)_i / y_i, the
+    Collatz–Wielandt upper bound on the eigenvalue, so σI − G' stays a nonsingular M-matrix;
+    its diagonally pivoted LU solves accurately componentwise, so components 1e-200 below
+    the largest keep their digits, and the shifts converge quadratically. ``sigma``: a known
+    upper bound on the eigenvalue to start from (the scaling does not change it). Also
+    returns the last shift.
+    """
+    P = problem.scipy_P0().tocoo()
+    q, sv = problem.q.numpy(), s.numpy()
+    n = problem.n
+    nan = torch.full_like(problem.q, float("nan"))
+    with np.errstate(over="ignore", under="ignore"):
+        data = P.data * np.exp(sv[P.row] - q[P.row] - sv[P.col])
+    if not np.all(np.isfinite(data)):
+        return None, nan, sigma
+    G = sp.csr_matrix((data, (P.row, P.col)), shape=(n, n))
+    I = sp.identity(n, format="csr")
+    y, log_y = np.ones(n), np.zeros(n)
+    sigma = float(np.max(G @ y)) if sigma is None else sigma
+    system, system_sigma = None, None
+    for _ in range(max_iterations):
+        if sigma != system_sigma:     # refactor only while the shift still moves
+            system, system_sigma = SparseSystem(sigma * I - G, method="direct"), sigma
+        x = system.solve(y)
+        if not np.all(np.isfinite(x)) or np.min(x) <= 0:
+            break     # σ hit the eigenvalue to rounding: y is as good as it gets
+        y = x / np.max(x)
+        if np.min(y) <= Z_MIN:   # underflow: this scaling cannot represent the eigenvector
+            with np.errstate(divide="ignore"):
+                vv = np.where(y > Z_MIN, sv - np.log(np.maximum(y, Z_MIN)), np.nan)
+            return None, torch.from_numpy(vv - np.nanmin(vv)), sigma
+        sigma = min(sigma, float(np.max((G @ y) / y)))
+        # The shift converges quadratically; the smallest components of y last (each
+        # iteration shrinks the other eigenvectors' share by (σ − λ)/(σ − λ₂)).
+        new_log_y = np.log(y)
+        if np.max(np.abs(new_log_y - log_y)) <= 1e-13 * max(1.0, float(np.max(np.abs(new_log_y)))):
+            break
+        log_y = new_log_y
+    else:
+        vv = sv - np.log(y)
+        return None, torch.from_numpy(vv - vv.min()), sigma
+    vv = sv - np.log(y)
+    v = torch.from_numpy(vv - vv.min())
+    return v, v, sigma
 
 
 def _passive_value(problem, formulation, gamma) -> torch.Tensor:
