@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
-from typing import Optional
+from typing import List, Optional
 
 
 class Estimator(str, Enum):
@@ -36,6 +36,95 @@ class ActorCriticConfig:
     target_gap: Optional[float] = None  # stop early once the exact relative gap is below this
 
 
+class Baseline(str, Enum):
+    loo = "loo"      # leave-one-out mean of the other rollouts (unbiased)
+    mean = "mean"    # batch mean (bias O(1/k))
+    none = "none"
+
+
+class LineSearch(str, Enum):
+    noiseless = "noiseless"  # the cost of one noiseless rollout (the paper's protocol, §5.1)
+    crn = "crn"              # mean noisy cost over a few rollouts, common random numbers
+    none = "none"            # fixed step θ ← θ + lr · direction
+
+
+class PI2Form(str, Enum):
+    paper = "paper"          # Theorem 3: θ += Σ_k w_k ε_k, w = softmax(−S/λ)
+    reference = "reference"  # Theodorou/Schaal: per-step cost-to-go, h-normalised, projected noise
+
+
+@dataclass
+class FiniteHorizonAlgoConfig:
+    """Algorithm 1's loop (pendulum): k noisy rollouts -> direction -> line search on the
+    noiseless cost (or a fixed step) -> θ update."""
+    name: str = "nmdp_reinforce"
+    iterations: int = 400
+    num_rollouts: int = 100        # k noisy rollouts per iteration (per worker under torchrun)
+    linesearch: LineSearch = LineSearch.noiseless
+    ls_rollouts: int = 10          # linesearch=crn: noisy rollouts per candidate (common random numbers)
+    ls_candidates: int = 8         # step lengths tried per iteration, in one batched noiseless rollout
+    ls_grow: int = 3               # of them, how many are longer than the last accepted step
+    ls_factor: float = 2.0         # ratio between consecutive step lengths
+    initial_step: float = 1.0      # first line-search step length ‖Δθ‖
+    lr: float = 0.01               # linesearch=false: θ ← θ + lr · direction
+    baseline: Baseline = Baseline.loo
+    causal: bool = True            # score at t times the cost from t on
+
+
+@dataclass
+class NMDPReinforceConfig(FiniteHorizonAlgoConfig):
+    """Theorem 1's estimator (MATH.md §3)."""
+    name: str = "nmdp_reinforce"
+
+
+@dataclass
+class GaussNewtonConfig(FiniteHorizonAlgoConfig):
+    """Theorem 2: direction −(H + λI)⁻¹ g, λ = damping · tr(H)/P."""
+    name: str = "gauss_newton"
+    damping: float = 0.1
+
+
+@dataclass
+class PI2Config(FiniteHorizonAlgoConfig):
+    """PI² in the paper form or the reference form (MATH.md §3)."""
+    name: str = "pi2"
+    form: PI2Form = PI2Form.paper
+    lam: Optional[float] = None    # paper form temperature λ; None: λ = (max S − min S)/h per batch
+    h: float = 10.0                # min–max sharpness (reference form; paper form when lam is None)
+    lr: float = 1.0                # PI² itself has no learning rate: θ += δθ
+
+
+@dataclass
+class ReinforceConfig(FiniteHorizonAlgoConfig):
+    """Classical state–action REINFORCE with a Gaussian policy N(f_θ(x), σ_π²) (Remark 1)."""
+    name: str = "reinforce"
+    policy_noise: Optional[float] = None  # σ_π in torque units; None: the system's σ/√dt
+
+
+@dataclass
+class PPOConfig:
+    """torchrl's ClipPPOLoss with a Collector over the pendulum EnvBase (reward = −cost per step)."""
+    name: str = "ppo"
+    env_steps: int = 4320000       # total environment steps (default: nmdp_reinforce's default run)
+    num_envs: int = 100            # environments stepped together (one batched EnvBase)
+    frames_per_batch: int = 10000  # env steps per PPO iteration (num_envs whole episodes)
+    epochs: int = 10
+    minibatch: int = 1000
+    lr: float = 3e-4
+    clip: float = 0.2
+    gamma: float = 1.0             # finite horizon: the undiscounted sum is the objective
+    gae_lambda: float = 0.95
+    entropy_coef: float = 0.0
+    init_log_std: float = 0.0      # log σ of the Gaussian (pre-tanh, in units of u_max)
+    critic_hidden: List[int] = field(default_factory=lambda: [64, 64])
+    max_grad_norm: float = 1.0
+
+
 SCHEMAS = {
     "actor_critic": ActorCriticConfig,
+    "nmdp_reinforce": NMDPReinforceConfig,
+    "gauss_newton": GaussNewtonConfig,
+    "pi2": PI2Config,
+    "reinforce": ReinforceConfig,
+    "ppo": PPOConfig,
 }

@@ -36,8 +36,30 @@ class EdgePolicyConfig:
     name: str = "edge"
 
 
+@dataclass
+class RBFPolicyConfig:
+    """Pendulum: normalised RBF mixture on an n_alpha × n_omega grid (paper §5.1)."""
+    name: str = "rbf"
+    n_alpha: int = 10                     # centres over α ∈ [−π, π) (periodic)
+    n_omega: int = 10                     # centres over ω ∈ [−omega_max, omega_max]
+    omega_max: float = 8.0
+    width: float = 1.0                    # Gaussian width in grid spacings
+    time_varying: bool = False            # one weight vector per time step
+    init_std: float = 1.0                 # random initial weights ~ N(0, init_std²)
+
+
+@dataclass
+class PendulumMLPPolicyConfig:
+    """Pendulum: an MLP on (cos α, sin α, ω/8), command bounded by u_max tanh."""
+    name: str = "pendulum_mlp"
+    hidden: List[int] = field(default_factory=lambda: [32, 32])
+    activation: Activation = Activation.tanh
+
+
 SCHEMAS = {
     "table": TablePolicyConfig,
     "mlp": MLPPolicyConfig,
     "edge": EdgePolicyConfig,
+    "rbf": RBFPolicyConfig,
+    "pendulum_mlp": PendulumMLPPolicyConfig,
 }

@@ -62,8 +62,23 @@ class LMDPFileProblemConfig:
     cost_type: CostType = CostType.lmdp
 
 
+@dataclass
+class PendulumProblemConfig:
+    """The MuJoCo pendulum swing-up (finite horizon; docs/pendulum.md)."""
+    name: str = "pendulum"
+    dt: float = 0.05                      # MuJoCo timestep (Euler integrator)
+    horizon: int = 100                    # T steps (5 s)
+    sigma: float = 0.5                    # torque noise ε ~ N(0, σ²/dt)
+    u_max: float = 5.0                    # bound on the deterministic command |u_c|
+    control_cost: float = 0.01            # S = Σ dt [(1 + cos α) + control_cost · u²]
+    alpha0: float = 0.0                   # start: hanging down, at rest
+    omega0: float = 0.0
+    nthread: int = 0                      # MuJoCo rollout threads (0: the calling thread)
+
+
 SCHEMAS = {
     "grid": GridProblemConfig,
     "random_graph": RandomGraphProblemConfig,
     "lmdp_file": LMDPFileProblemConfig,
+    "pendulum": PendulumProblemConfig,
 }

@@ -6,6 +6,8 @@ respect to θ is the estimate, so one backward pass serves any parameterisation.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -51,3 +53,110 @@ def theorem1_surrogate(log_prob: torch.Tensor, step_cost: torch.Tensor,
         weight = total.unsqueeze(1).expand_as(step_cost)
     weight = baseline_subtract(weight.detach(), baseline)
     return (weight * log_prob).sum(1).mean(0)
+
+
+def remark1_reinforce_surrogate(action_log_prob: torch.Tensor, step_cost: torch.Tensor,
+                                final_cost: torch.Tensor | None = None, *, baseline: str = "loo",
+                                causal: bool = True) -> torch.Tensor:
+    """Classical (state–action) REINFORCE, the contrast of Remark 1 (MATH.md §3):
+
+        g = E_{X,U}[ S(X) Σ_{t<T} ∇_θ log π_θ(u_t | x_t, t) ]
+
+    ``action_log_prob`` (K, T) holds log π_θ(a_t|x_t) of the stochastic policy's own actions;
+    the system's noise is not in the score, it only adds variance to S. Same baselines and
+    causality as :func:`theorem1_surrogate` (the weighting is identical, the score is not).
+    """
+    return theorem1_surrogate(action_log_prob, step_cost, final_cost, baseline=baseline, causal=causal)
+
+
+def theorem2_gauss_newton_matrix(scores: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
+    """Theorem 2 (MATH.md §3): the Gauss–Newton Hessian approximation
+
+        H ≈ E_X[ S(X) ∇_θ log Π_θ(X) ∇_θ log Π_θ(X)ᵀ ],   ∇ log Π_θ(X) = Σ_t ∇ log Π_θ(x_{t+1}|x_t, t),
+
+    estimated as (1/K) Σ_k S_k s_k s_kᵀ from per-rollout scores ``scores`` (K, P) and costs
+    ``costs`` (K,). Positive semi-definite whenever S ≥ 0 (a sum of S_k s_k s_kᵀ).
+    Dense (P, P): for small P and for tests; training uses :func:`theorem2_gauss_newton_step`.
+    """
+    if (costs < 0).any():
+        raise ValueError("Theorem 2 needs S(X) >= 0")
+    w = costs / costs.shape[0]
+    return (scores * w.unsqueeze(1)).T @ scores
+
+
+def theorem2_gauss_newton_step(scores: torch.Tensor, costs: torch.Tensor, grad: torch.Tensor,
+                               damping: float) -> tuple[torch.Tensor, float]:
+    """(H + λI)⁻¹ g for Theorem 2's H = AᵀA, A = diag(√(S/K)) · scores, without forming H:
+    (AᵀA + λI)⁻¹ g = (g − Aᵀ (AAᵀ + λI)⁻¹ A g) / λ  (a K×K solve, any number of parameters P).
+
+    λ = ``damping`` · tr(H)/P (relative damping, so it is scale-free). Returns (step, λ).
+    """
+    if (costs < 0).any():
+        raise ValueError("Theorem 2 needs S(X) >= 0")
+    K, P = scores.shape
+    A = scores * torch.sqrt(costs / K).unsqueeze(1)
+    lam = float(damping) * float((A * A).sum()) / P
+    lam = max(lam, torch.finfo(scores.dtype).tiny)
+    small = A @ A.T + lam * torch.eye(K, dtype=A.dtype)
+    inner = torch.linalg.solve(small, A @ grad)
+    return (grad - A.T @ inner) / lam, lam
+
+
+def pi2_weights(costs: torch.Tensor, lam: float) -> torch.Tensor:
+    """w_k = exp(−S_k/λ) / Σ_j exp(−S_j/λ), by a softmax (logsumexp-stable)."""
+    return torch.softmax(-costs / lam, 0)
+
+
+def risk_seeking_objective(costs: torch.Tensor, lam: float) -> torch.Tensor:
+    """The sample estimate of Theorem 4's objective −λ log E[exp(−S(X)/λ)]:
+    −λ (logsumexp_k(−S_k/λ) − log K)."""
+    K = costs.shape[0]
+    return -lam * (torch.logsumexp(-costs / lam, 0) - math.log(K))
+
+
+def theorem4_pi2_paper_direction(scores: torch.Tensor, costs: torch.Tensor, lam: float,
+                                 noise_var: float) -> torch.Tensor:
+    """PI², *paper form* (Theorem 3; MATH.md §3): θ_t ← θ_t + Σ_k w_k ε_{t,k}, w = softmax(−S/λ).
+
+    Written for any policy through the Theorem 3 score ∇_θ log Π_θ(X_k) = Σ_t (∂u_c/∂θ)ᵀ ε_{t,k}/Var(ε):
+    the direction is Var(ε) · Σ_k w_k ∇_θ log Π_θ(X_k), which for the open-loop
+    parameterisation u_c = θ_t is exactly Σ_k w_k ε_{t,k}. ``scores`` (K, P) per-rollout,
+    ``noise_var`` = Var(ε) = σ²/dt.
+
+    Theorem 4: λ Σ_k w_k ∇log Π(X_k) is the (self-normalised) estimate of −∇_θ of the
+    risk-seeking objective −λ log E[exp(−S/λ)], so this direction is −∇ of it up to the scale
+    Var(ε)/λ. As λ → ∞, λ(Σ_k w_k s_k − s̄) → −(1/K) Σ_k (S_k − S̄) s_k: the NMDP-REINFORCE
+    estimate with a mean baseline (s̄, the mean score, has expectation zero).
+    """
+    return noise_var * (pi2_weights(costs, lam).unsqueeze(1) * scores).sum(0)
+
+
+def pi2_reference_direction(basis: torch.Tensor, noise: torch.Tensor, cost_to_go: torch.Tensor,
+                            h: float = 10.0, time_invariant: bool = True) -> torch.Tensor:
+    """PI², *reference form* (Theodorou et al. 2010 / Schaal's code; MATH.md §3).
+
+    ``basis`` (K, T, B): g_{t,k} = ∂u_c/∂θ at (x_{t,k}, t) over the B weights in use at t
+    (the basis activations); ``noise`` (K, T): the exploration ε_{t,k} in torque space;
+    ``cost_to_go`` (K, T): S_{t,k}, the cost from t on of rollout k.
+
+    * P_{t,k} = softmax_k(−h (S_{t,k} − min_k S_{t,k}) / (max_k S_{t,k} − min_k S_{t,k}));
+    * projected noise: M_t ε with M_t = R⁻¹ g gᵀ/(gᵀR⁻¹g), R = I; torque noise ε acts on θ as
+      the minimum-norm parameter perturbation g ε / (gᵀg), so δθ_t = Σ_k P_{t,k} g_{t,k} ε_{t,k}/(g_{t,k}ᵀ g_{t,k});
+    * time-invariant θ: δθ_j = Σ_t (T − t) ḡ_{t,j} δθ_{t,j} / Σ_t (T − t) ḡ_{t,j}, the time
+      weighting times the (probability-weighted) activation ḡ_{t,j} = Σ_k P_{t,k} g_{t,k,j},
+      normalised per basis function. Time-varying θ: δθ_t itself, shape (T, B).
+
+    Returns the update to *add* to θ (PI² steps with η = 1).
+    """
+    K, T, B = basis.shape
+    lo = cost_to_go.min(0, keepdim=True).values
+    hi = cost_to_go.max(0, keepdim=True).values
+    span = torch.where(hi - lo > 0, hi - lo, torch.ones_like(hi))
+    P = torch.softmax(-h * (cost_to_go - lo) / span, 0)                      # (K, T)
+    gg = (basis * basis).sum(-1).clamp_min(torch.finfo(basis.dtype).tiny)   # (K, T)
+    dtheta_t = (P.unsqueeze(-1) * basis * (noise / gg).unsqueeze(-1)).sum(0)  # (T, B)
+    if not time_invariant:
+        return dtheta_t
+    g_bar = (P.unsqueeze(-1) * basis).sum(0)                                  # (T, B)
+    w = (T - torch.arange(T, dtype=basis.dtype)).unsqueeze(1) * g_bar
+    return (w * dtheta_t).sum(0) / w.sum(0).clamp_min(torch.finfo(basis.dtype).tiny)

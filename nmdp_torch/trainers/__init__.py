@@ -15,6 +15,11 @@ from .base import Trainer
 #: algo name -> "module:Class"
 TRAINERS = {
     "actor_critic": "nmdp_torch.trainers.actor_critic:ActorCriticTrainer",
+    "nmdp_reinforce": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",
+    "gauss_newton": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",
+    "pi2": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",
+    "reinforce": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",
+    "ppo": "nmdp_torch.trainers.ppo:PPOTrainer",
 }
 
 

@@ -1,0 +1,3 @@
+defaults:
+  - /schema/algo@_here_: gauss_newton
+  - _self_

@@ -1,0 +1,3 @@
+defaults:
+  - /schema/algo@_here_: nmdp_reinforce
+  - _self_

@@ -1,0 +1,3 @@
+defaults:
+  - /schema/algo@_here_: pi2
+  - _self_

@@ -1,0 +1,3 @@
+defaults:
+  - /schema/algo@_here_: ppo
+  - _self_

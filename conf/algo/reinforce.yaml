@@ -1,0 +1,3 @@
+defaults:
+  - /schema/algo@_here_: reinforce
+  - _self_

@@ -1,0 +1,1 @@
+"""Ground truth: exact optimal solutions and exact evaluation of any policy."""

@@ -1,0 +1,1 @@
+"""Policies: how Π_θ is parameterised."""

@@ -1,0 +1,269 @@
+"""Finite-horizon policy search on the pendulum: Algorithm 1 and its rivals (MATH.md §3).
+
+One loop (paper §5.1's protocol), one method per algorithm for the update *direction*:
+
+    k noisy rollouts of the deterministic policy (the actuator noise is the exploration)
+    -> direction d   (nmdp_reinforce: −g, Theorem 1 | gauss_newton: −(H + λI)⁻¹g, Theorem 2 |
+                      pi2: δθ, paper form (Theorem 3/4) or reference form | reinforce: −g of
+                      classical REINFORCE with a Gaussian policy, Remark 1)
+    -> line search: the noiseless cost of θ + η d/‖d‖ for several η in ONE batched noiseless
+       rollout (one policy per rollout); keep the best if it beats the current noiseless cost
+       (``linesearch=crn``: the mean cost of a few noisy rollouts with common random numbers
+       instead; ``linesearch=none``: θ ← θ + lr d)
+
+``algo=nmdp_reinforce|gauss_newton|pi2|reinforce`` all run here; ``algo=ppo`` is
+:mod:`nmdp_torch.trainers.ppo`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+
+from .. import distributed
+from ..config import value
+from ..errors import ConfigError
+from ..exact.pendulum_dp import load_reference
+from ..gradients.finite_horizon import (cost_to_go, pi2_reference_direction,
+                                        remark1_reinforce_surrogate, theorem1_surrogate,
+                                        theorem2_gauss_newton_step, theorem4_pi2_paper_direction)
+from ..policies.rbf import build_pendulum_policy
+from ..problems.pendulum import PendulumProblem, Trajectory
+from ..seeding import generator
+from .base import Trainer
+
+
+@dataclass
+class Batch:
+    """k noisy rollouts and what every estimator reads from them."""
+    traj: Trajectory
+    torque: torch.Tensor       # (k, T) applied torque, recovered from the states
+    step_cost: torch.Tensor    # (k, T) ℓ_t
+    cost: torch.Tensor         # (k,)   S(X)
+
+
+class FiniteHorizonTrainer(Trainer):
+    problems = ("pendulum",)
+    progress_keys = ("noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s")
+
+    def __init__(self, cfg: DictConfig, run_dir: str):
+        super().__init__(cfg, run_dir)
+        a = cfg.algo
+        if value(cfg.formulation.name) != "fh":
+            raise ConfigError(f"problem=pendulum is finite horizon: use formulation=fh "
+                              f"(got {value(cfg.formulation.name)})")
+        if a.num_rollouts < 2:
+            raise ConfigError(f"algo.num_rollouts must be >= 2, got {a.num_rollouts}")
+        if value(a.linesearch) != "none" and (a.ls_candidates < 1 or not a.ls_factor > 1 or not a.initial_step > 0
+                             or not 0 <= a.ls_grow < a.ls_candidates + 1):
+            raise ConfigError("line search needs ls_candidates >= 1, ls_factor > 1, initial_step > 0, "
+                              "0 <= ls_grow <= ls_candidates")
+        self.algo = a.name
+        self.problem = PendulumProblem.from_config(cfg.problem)
+        self.policy = build_pendulum_policy(cfg.policy, self.problem, generator(cfg.seed, "init"))
+        if self.algo == "pi2" and value(a.form) == "reference" and not hasattr(self.policy, "command_jacobian"):
+            raise ConfigError("algo=pi2 algo.form=reference needs basis activations: use policy=rbf "
+                              "(or algo.form=paper, which works with any policy)")
+        if self.algo == "pi2" and a.lam is not None and not a.lam > 0:
+            raise ConfigError(f"algo.lam must be positive (or null for the min–max rule), got {a.lam}")
+        if self.algo == "gauss_newton" and not a.damping > 0:
+            raise ConfigError(f"algo.damping must be positive, got {a.damping}")
+        self.direction_fn = getattr(self, f"{self.algo}_direction")
+        self.step_size = float(a.initial_step)
+        self.noiseless_cost = self.current_noiseless_cost()
+        self.noisy_cost = float("nan")
+        self.reference = load_reference(self.problem)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def theta(self) -> torch.Tensor:
+        return self.policy.theta
+
+    def parameters(self) -> list[torch.Tensor]:
+        return [self.policy.theta]
+
+    def current_noiseless_cost(self) -> float:
+        return float(self.problem.noiseless_costs(self.policy.command_fn())[0])
+
+    def collect(self, iteration: int) -> Batch:
+        """k noisy rollouts of the current policy, seeded by (seed, rank, iteration)."""
+        gen = generator(self.cfg.seed, "rollout", self.rank, iteration)
+        k = int(self.cfg.algo.num_rollouts)
+        noise = self.problem.sample_noise(gen, k)
+        action_noise = None
+        if self.algo == "reinforce":
+            action_noise = self.problem.sample_noise(gen, k, std=self.policy_noise)
+        traj = self.problem.rollout(self.policy.command_fn(), noise, action_noise=action_noise)
+        torque = self.problem.recover_torque(traj.alpha, traj.omega)
+        step_cost = self.problem.step_costs(traj.alpha, torque)
+        return Batch(traj, torque, step_cost, step_cost.sum(1))
+
+    @property
+    def policy_noise(self) -> float:
+        """REINFORCE's σ_π (torque units)."""
+        s = self.cfg.algo.policy_noise
+        return self.problem.noise_std if s is None else float(s)
+
+    def commands(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """(θ_rows, u_c): k copies of θ as one leaf (k, P), and the commands u_c(x_t, t) (k, T)
+        of rollout k computed with copy k, so that ∂/∂θ_rows gives per-rollout gradients
+        and their sum over rows the batch gradient."""
+        k, T = batch.torque.shape
+        rows = self.theta.detach().expand(k, -1).clone().requires_grad_(True)
+        t = torch.arange(T).expand(k, T)
+        u_c = self.policy.command(batch.traj.alpha[:, :T], batch.traj.omega[:, :T], t, theta=rows)
+        return rows, u_c
+
+    def theorem1_gradient(self, rows, log_prob, batch, retain_graph=False) -> torch.Tensor:
+        a = self.cfg.algo
+        surrogate = theorem1_surrogate(log_prob, batch.step_cost, baseline=value(a.baseline),
+                                       causal=bool(a.causal))
+        return torch.autograd.grad(surrogate, rows, retain_graph=retain_graph)[0].sum(0)
+
+    # ------------------------------------------------------------------ the algorithms
+    def nmdp_reinforce_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
+        """Algorithm 1: d = −g, g the Theorem 1 estimate from the recovered noise."""
+        rows, u_c = self.commands(batch)
+        log_prob = self.problem.log_prob(u_c, batch.torque)
+        return -self.theorem1_gradient(rows, log_prob, batch), {}
+
+    def gauss_newton_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
+        """Theorem 2: d = −(H + λI)⁻¹ g, H = E[S ∇logΠ(X) ∇logΠ(X)ᵀ] from per-rollout scores."""
+        rows, u_c = self.commands(batch)
+        log_prob = self.problem.log_prob(u_c, batch.torque)
+        g = self.theorem1_gradient(rows, log_prob, batch, retain_graph=True)
+        scores = torch.autograd.grad(log_prob.sum(), rows)[0]            # (k, P) ∇log Π(X_k)
+        step, lam = theorem2_gauss_newton_step(scores, batch.cost, g, float(self.cfg.algo.damping))
+        return -step, {"damping": lam}
+
+    def pi2_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
+        """PI²: paper form Var(ε) Σ_k w_k ∇logΠ(X_k) (Theorem 3/4), or the reference form."""
+        a = self.cfg.algo
+        if value(a.form) == "paper":
+            rows, u_c = self.commands(batch)
+            scores = torch.autograd.grad(self.problem.log_prob(u_c, batch.torque).sum(), rows)[0]
+            S = batch.cost
+            lam = float(a.lam) if a.lam is not None else max(float(S.max() - S.min()), 1e-12) / float(a.h)
+            d = theorem4_pi2_paper_direction(scores, S, lam, self.problem.noise_std ** 2)
+            return d, {"temperature": lam}
+        T = batch.torque.shape[1]
+        t = torch.arange(T).expand_as(batch.torque)
+        with torch.no_grad():
+            basis = self.policy.command_jacobian(batch.traj.alpha[:, :T], batch.traj.omega[:, :T], t)
+            eps = batch.torque - batch.traj.command                       # recovered ε
+            d = pi2_reference_direction(basis, eps, cost_to_go(batch.step_cost), h=float(a.h),
+                                        time_invariant=not self.policy.time_varying)
+        return d.reshape(-1), {}
+
+    def reinforce_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
+        """Classical REINFORCE (Remark 1): score of the Gaussian policy's own actions a_t."""
+        a = self.cfg.algo
+        rows, u_c = self.commands(batch)
+        var = self.policy_noise ** 2
+        log_pi = -0.5 * (batch.traj.action - u_c) ** 2 / var - 0.5 * math.log(2 * math.pi * var)
+        surrogate = remark1_reinforce_surrogate(log_pi, batch.step_cost, baseline=value(a.baseline),
+                                                causal=bool(a.causal))
+        return -torch.autograd.grad(surrogate, rows)[0].sum(0), {}
+
+    # ------------------------------------------------------------------ the step
+    def line_search(self, direction: torch.Tensor, iteration: int) -> tuple[float, int]:
+        """Try θ + η d/‖d‖ for ls_candidates step lengths η around the last accepted one, all
+        policies in one batched rollout, and keep the best if it beats the current θ.
+
+        ``noiseless`` (the paper's protocol): the objective is the cost of one noiseless rollout.
+        ``crn``: the mean cost of ls_rollouts noisy rollouts with common random numbers (the same
+        fresh noise for every candidate and for the current θ), i.e. the expected cost the
+        gradient descends. Returns (accepted η or 0, env steps used).
+        """
+        a = self.cfg.algo
+        norm = float(direction.norm())
+        n = int(a.ls_candidates)
+        if not math.isfinite(norm) or norm == 0.0:
+            return 0.0, 0
+        powers = torch.arange(n, dtype=torch.float64) - (n - 1 - int(a.ls_grow))
+        etas = self.step_size * float(a.ls_factor) ** powers
+        theta = self.theta.detach()
+        candidates = theta + etas.unsqueeze(1) * (direction / norm)
+        T = self.problem.horizon
+        if value(a.linesearch) == "noiseless":
+            costs = self.problem.noiseless_costs(self.policy.command_fn(candidates), k=n)
+            current, used = self.noiseless_cost, n * T
+        else:
+            m = int(a.ls_rollouts)
+            noise = self.problem.sample_noise(generator(self.cfg.seed, "linesearch", self.rank, iteration), m)
+            params = torch.cat([theta.unsqueeze(0), candidates]).repeat_interleave(m, 0)
+            traj = self.problem.rollout(self.policy.command_fn(params), noise.repeat(n + 1, 1))
+            mean = self.problem.cost(traj).view(n + 1, m).mean(1)
+            current, costs, used = float(mean[0]), mean[1:], (n + 1) * m * T
+        best = int(torch.argmin(costs))
+        if float(costs[best]) < current:
+            with torch.no_grad():
+                self.theta.copy_(candidates[best])
+            self.step_size = float(etas[best])
+            if value(a.linesearch) == "noiseless":
+                self.noiseless_cost = float(costs[best])
+            return self.step_size, used
+        self.step_size /= float(a.ls_factor)   # nothing improved: search a notch shorter next time
+        return 0.0, used
+
+    def train_step(self, iteration: int) -> dict[str, float]:
+        t0 = time.perf_counter()
+        batch = self.collect(iteration)
+        direction, info = self.direction_fn(batch)
+        direction = direction.detach()
+        distributed.all_reduce_mean([direction])
+        steps = batch.torque.numel()
+        if value(self.cfg.algo.linesearch) != "none":
+            step, used = self.line_search(direction, iteration)
+            steps += used
+        else:
+            step = float(self.cfg.algo.lr)
+            with torch.no_grad():
+                self.theta.add_(step * direction)
+        if value(self.cfg.algo.linesearch) != "noiseless":
+            self.noiseless_cost = self.current_noiseless_cost()  # the figure of merit (not used to learn)
+        self.samples += steps
+        self.noisy_cost = float(batch.cost.mean())
+        elapsed = time.perf_counter() - t0
+        return {"noiseless_cost": self.noiseless_cost, "noisy_cost": self.noisy_cost,
+                "grad_norm": float(direction.norm()), "step_size": step,
+                "steps_per_s": steps / max(elapsed, 1e-9), **info}
+
+    # ------------------------------------------------------------------ bookkeeping
+    def final_metrics(self) -> dict[str, Any]:
+        return pendulum_metrics(self.noiseless_cost, self.reference, self.samples * self.world_size,
+                                noisy_cost=self.noisy_cost, policy=self.policy.describe())
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"theta": self.theta.detach().clone(), "step_size": self.step_size,
+                "noiseless_cost": self.noiseless_cost, "noisy_cost": self.noisy_cost}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        with torch.no_grad():
+            self.theta.copy_(state["theta"])
+        self.step_size = float(state["step_size"])
+        self.noiseless_cost = float(state["noiseless_cost"])
+        self.noisy_cost = float(state["noisy_cost"])
+
+    def evaluate(self, eval_cfg: DictConfig, out_dir: str) -> dict[str, Any]:
+        from ..problems.pendulum_viz import evaluate_pendulum
+        field = None
+        if not self.policy.time_varying:
+            field = lambda a, w: self.policy.command(a, w, 0).detach()
+        return evaluate_pendulum(self.problem, self.policy.command_fn(), eval_cfg, out_dir,
+                                 reference=self.reference, field_fn=field,
+                                 title=f"{self.algo}, {self.policy.describe()}, iteration {self.iteration}")
+
+
+def pendulum_metrics(noiseless_cost: float, reference: dict | None, env_steps: int, **extra) -> dict:
+    """metrics.json keys shared by the pendulum trainers."""
+    optimum = None if reference is None else float(reference["J_star"])
+    out = {"noiseless_cost": noiseless_cost, "optimum": optimum, "env_steps": int(env_steps), **extra}
+    if optimum is not None:
+        out["cost_over_optimum"] = noiseless_cost / optimum
+    return out
