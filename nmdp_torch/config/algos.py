@@ -60,7 +60,7 @@ class FiniteHorizonAlgoConfig:
     name: str = "nmdp_reinforce"
     iterations: int = 400
     num_rollouts: int = 100        # k noisy rollouts per iteration (per worker under torchrun)
-    linesearch: LineSearch = LineSearch.noiseless
+    linesearch: LineSearch = LineSearch.crn      # the paper used noiseless (see docs/pendulum.md)
     ls_rollouts: int = 10          # linesearch=crn: noisy rollouts per candidate (common random numbers)
     ls_candidates: int = 8         # step lengths tried per iteration, in one batched noiseless rollout
     ls_grow: int = 3               # of them, how many are longer than the last accepted step

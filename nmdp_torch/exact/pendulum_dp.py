@@ -6,9 +6,10 @@ Two stages:
    V_T = 0,  V_t(x) = min_u dt[(1 + cos α) + c u²] + V_{t+1}(f(x, u)),  u on a grid in
    [−u_max, u_max], f the exact Euler step, V_{t+1} read by bilinear interpolation (periodic in α,
    clamped in ω). A greedy forward pass through the V_t gives an open-loop control sequence.
-2. **Open-loop shooting**: the T controls, parameterised u_t = u_max tanh(v_t), refined by L-BFGS
-   on the exact noiseless cost (autograd through the analytic Euler step, float64), started from
-   the DP sequence. The result is checked by a MuJoCo rollout.
+2. **Open-loop shooting**: the T controls refined by L-BFGS-B (L-BFGS with the box
+   |u_t| <= u_max) on the exact noiseless cost (autograd through the analytic Euler step,
+   float64), started from the DP sequence. The result is checked by a MuJoCo rollout and by
+   its first-order (KKT) residual.
 
 Any policy's noiseless rollout is one open-loop control sequence of this deterministic system, so
 J* is a lower bound on every policy's noiseless cost (up to L-BFGS finding the global optimum,
@@ -115,21 +116,40 @@ def open_loop_cost(problem: PendulumProblem, u: torch.Tensor) -> torch.Tensor:
     return total
 
 
-def refine_by_shooting(problem: PendulumProblem, u0: torch.Tensor, iterations: int = 500) -> torch.Tensor:
-    """L-BFGS on v, u = u_max tanh(v), from u0 (clipped strictly inside the bound)."""
-    v = torch.atanh((u0 / problem.u_max).clamp(-0.999, 0.999)).clone().requires_grad_(True)
-    opt = torch.optim.LBFGS([v], lr=1.0, max_iter=iterations, history_size=50, tolerance_grad=1e-12,
-                            tolerance_change=1e-15, line_search_fn="strong_wolfe")
+def refine_by_shooting(problem: PendulumProblem, u0: torch.Tensor, iterations: int = 20000) -> torch.Tensor:
+    """L-BFGS-B (L-BFGS with the box |u_t| <= u_max) on the T open-loop controls, from u0,
+    with exact gradients by autograd through the analytic Euler step."""
+    from scipy.optimize import minimize
 
-    def closure():
-        opt.zero_grad()
-        loss = open_loop_cost(problem, problem.u_max * torch.tanh(v))
+    def f(x):
+        u = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+        loss = open_loop_cost(problem, u)
         loss.backward()
-        return loss
+        return float(loss.detach()), u.grad.numpy().copy()
 
-    for _ in range(4):
-        opt.step(closure)
-    return (problem.u_max * torch.tanh(v)).detach()
+    x, best = u0.numpy(), float("inf")
+    for _ in range(50):   # L-BFGS-B stops on a relative-reduction test long before KKT: restart
+        res = minimize(f, x, jac=True, method="L-BFGS-B",
+                       bounds=[(-problem.u_max, problem.u_max)] * problem.horizon,
+                       options={"maxiter": iterations, "maxfun": 4 * iterations, "ftol": 1e-16,
+                                "gtol": 1e-11, "maxcor": 50})
+        x = res.x
+        if best - res.fun < 1e-13:
+            break
+        best = res.fun
+    return torch.tensor(x, dtype=torch.float64)
+
+
+def kkt_residual(problem: PendulumProblem, u: torch.Tensor) -> float:
+    """Largest violation of the box-constrained first-order conditions at u: |∂S/∂u_t| for
+    interior controls, max(0, ∂S/∂u_t · sign u_t) for controls at the bound."""
+    u = u.clone().requires_grad_(True)
+    open_loop_cost(problem, u).backward()
+    g = u.grad
+    at_bound = u.detach().abs() >= problem.u_max - 1e-9
+    inner = g[~at_bound].abs().max() if (~at_bound).any() else torch.tensor(0.0)
+    outer = (g * torch.sign(u.detach()))[at_bound].clamp_min(0).max() if at_bound.any() else torch.tensor(0.0)
+    return float(torch.maximum(inner, outer))
 
 
 def mujoco_cost(problem: PendulumProblem, u: torch.Tensor) -> float:
@@ -149,9 +169,11 @@ def compute_reference(problem: PendulumProblem, n_alpha: int = 256, n_omega: int
     u_star = refine_by_shooting(problem, u_dp)
     J_star = float(open_loop_cost(problem, u_star))
     J_mj = mujoco_cost(problem, u_star)
+    residual = kkt_residual(problem, u_star)
     return {"settings": problem.settings(),
             "grid": {"n_alpha": n_alpha, "n_omega": n_omega, "omega_max": omega_max, "n_u": n_u},
             "J_dp_grid": J_grid, "J_dp_rollout": J_dp, "J_star": J_star, "J_star_mujoco": J_mj,
+            "kkt_residual": residual,
             "controls": u_star.tolist(), "seconds": time.perf_counter() - t0}
 
 
@@ -190,7 +212,7 @@ def main(argv=None) -> None:
     with open(args.out, "w") as f:
         json.dump(ref, f, indent=1)
     print(f"J* = {ref['J_star']:.6f} (DP grid {ref['J_dp_grid']:.4f}, DP rollout {ref['J_dp_rollout']:.4f}, "
-          f"MuJoCo check {ref['J_star_mujoco']:.6f}) in {ref['seconds']:.0f} s -> {args.out}")
+          f"MuJoCo check {ref['J_star_mujoco']:.6f}, KKT residual {ref['kkt_residual']:.1e}) in {ref['seconds']:.0f} s -> {args.out}")
 
 
 if __name__ == "__main__":

@@ -74,8 +74,8 @@ def plot_rollouts(path: str, problem: PendulumProblem, clean, noisy, field_fn, r
         ax.text(0.5, 1.02, "time-varying policy: no single torque field", transform=ax.transAxes,
                 ha="center", fontsize=8)
 
-    def draw(alpha, omega, **kw):
-        a = wrap_angle(alpha).numpy()
+    def draw(angle, omega, **kw):
+        a = wrap_angle(angle).numpy()
         w = omega.numpy()
         jumps = np.where(np.abs(np.diff(a)) > math.pi)[0] + 1   # break the line where α wraps
         for seg_a, seg_w in zip(np.split(a, jumps), np.split(w, jumps)):
@@ -101,7 +101,12 @@ def plot_rollouts(path: str, problem: PendulumProblem, clean, noisy, field_fn, r
     ax2 = fig.add_subplot(gs[1, 1], sharex=ax1)
     ax2.step(t[:-1], clean.torque[0].numpy(), "k", where="post", label="noiseless torque")
     if reference is not None and "controls" in reference:
-        ax2.step(t[:-1], reference["controls"], "C1", where="post", lw=0.8, label="open-loop optimum")
+        # the problem is mirror-symmetric (u -> −u, α -> −α): draw the optimum swinging the same way
+        ref_u = np.asarray(reference["controls"])
+        first = clean.torque[0].numpy()
+        if float(np.dot(ref_u[:20], first[:20])) < 0:
+            ref_u = -ref_u
+        ax2.step(t[:-1], ref_u, "C1", where="post", lw=0.8, label="open-loop optimum")
     ax2.axhline(problem.u_max, color="r", ls=":")
     ax2.axhline(-problem.u_max, color="r", ls=":")
     ax2.set(xlabel="time (s)", ylabel="torque u")

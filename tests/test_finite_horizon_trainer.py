@@ -1,0 +1,144 @@
+"""The finite-horizon trainer family on the pendulum: every algorithm runs, learns, resumes,
+and the command line trains and evaluates."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from nmdp_torch import config
+from nmdp_torch.checkpoint import load_checkpoint
+from nmdp_torch.errors import ConfigError
+from nmdp_torch.trainers import build_trainer
+
+torch.set_num_threads(1)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+config.register()
+
+
+def make_cfg(*overrides):
+    with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
+        return compose("train", overrides=["problem=pendulum", "progress=false", *overrides])
+
+
+def test_problem_pendulum_picks_its_defaults():
+    cfg = make_cfg()
+    assert cfg.algo.name == "nmdp_reinforce" and cfg.policy.name == "rbf"
+    assert config.value(cfg.formulation.name) == "fh" and cfg.critic.name == "none"
+    assert (cfg.problem.dt, cfg.problem.horizon, cfg.problem.sigma, cfg.problem.u_max) == (0.05, 100, 0.5, 5.0)
+    assert make_cfg("algo=pi2").algo.name == "pi2"       # the command line still wins
+
+
+@pytest.mark.parametrize("overrides", [
+    ["algo=nmdp_reinforce"],
+    ["algo=nmdp_reinforce", "algo.linesearch=noiseless"],
+    ["algo=nmdp_reinforce", "algo.linesearch=none", "algo.causal=false", "algo.baseline=mean"],
+    ["algo=gauss_newton"],
+    ["algo=pi2", "algo.form=paper"],
+    ["algo=pi2", "algo.form=reference", "algo.linesearch=none"],
+    ["algo=pi2", "algo.form=reference", "policy.time_varying=true"],
+    ["algo=reinforce"],
+    ["algo=nmdp_reinforce", "policy=pendulum_mlp"],
+    ["algo=pi2", "policy=pendulum_mlp"],
+])
+def test_every_algorithm_takes_finite_steps(tmp_path, overrides):
+    cfg = make_cfg(*overrides, "algo.num_rollouts=8", "algo.iterations=2", "algo.ls_rollouts=2",
+                   "problem.horizon=30")
+    trainer = build_trainer(cfg, str(tmp_path))
+    theta0 = trainer.theta.detach().clone()
+    scalars = [trainer.train_step(i) for i in range(2)]
+    for s in scalars:
+        assert all(math.isfinite(v) for v in s.values()), s
+        assert {"noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s"} <= set(s)
+    assert torch.isfinite(trainer.theta).all()
+    a = cfg.algo
+    per_iter = 8 * 30 + {"noiseless": a.ls_candidates * 30, "crn": (a.ls_candidates + 1) * a.ls_rollouts * 30,
+                         "none": 0}[config.value(a.linesearch)]
+    assert trainer.samples == 2 * per_iter
+    moved = not torch.equal(trainer.theta.detach(), theta0)
+    assert moved or all(s["step_size"] == 0 for s in scalars)
+    # the logged noiseless cost is the current policy's
+    assert trainer.current_noiseless_cost() == pytest.approx(scalars[-1]["noiseless_cost"], abs=1e-12)
+
+
+def test_bad_configs_fail_with_one_line_errors(tmp_path):
+    with pytest.raises(ConfigError, match="formulation=fh"):
+        build_trainer(make_cfg("formulation=fe"), str(tmp_path))
+    with pytest.raises(ConfigError, match="policy=rbf"):
+        build_trainer(make_cfg("algo=pi2", "algo.form=reference", "policy=pendulum_mlp"), str(tmp_path))
+    with pytest.raises(ConfigError, match="num_rollouts"):
+        build_trainer(make_cfg("algo.num_rollouts=1"), str(tmp_path))
+    with pytest.raises(ConfigError, match="sigma"):
+        build_trainer(make_cfg("problem.sigma=-1"), str(tmp_path))
+    with pytest.raises(Exception):            # enum checked at composition
+        make_cfg("algo=pi2", "algo.form=sideways")
+
+
+def test_nmdp_reinforce_learns_to_swing_up(tmp_path):
+    """40 default iterations take the noiseless cost from hanging (≈10) to a swing-up (< 5)."""
+    cfg = make_cfg("algo.iterations=40")
+    trainer = build_trainer(cfg, str(tmp_path))
+    start = trainer.noiseless_cost
+    for i in range(40):
+        trainer.train_step(i)
+    assert start > 9.5 and trainer.noiseless_cost < 5.0
+
+
+@pytest.mark.slow
+def test_default_run_reaches_within_5_percent_of_the_dp_optimum(tmp_path):
+    cfg = make_cfg()
+    trainer = build_trainer(cfg, str(tmp_path))
+    metrics = trainer.fit()
+    assert metrics["noiseless_cost"] <= 1.05 * metrics["optimum"]
+
+
+def test_resume_repeats_the_uninterrupted_run(tmp_path):
+    over = ["algo.num_rollouts=10", "problem.horizon=40", "checkpoint_every=2", "algo.ls_rollouts=3"]
+    straight = build_trainer(make_cfg(*over, "algo.iterations=4"), str(tmp_path / "a"))
+    m1 = straight.fit()
+    first = build_trainer(make_cfg(*over, "algo.iterations=2"), str(tmp_path / "b"))
+    first.fit()
+    ckpt = load_checkpoint(os.path.join(tmp_path / "b", "checkpoint.pt"))
+    second = build_trainer(make_cfg(*over, "algo.iterations=4"), str(tmp_path / "c"))
+    second.restore(ckpt)
+    m2 = second.fit()
+    assert torch.equal(straight.theta, second.theta)
+    assert m1["noiseless_cost"] == m2["noiseless_cost"] and m1["env_steps"] == m2["env_steps"]
+
+
+def test_cli_train_then_evaluate(tmp_path):
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    run = tmp_path / "run"
+    r = subprocess.run([sys.executable, "train.py", "problem=pendulum", "algo.iterations=3",
+                        "algo.num_rollouts=10", "algo.ls_rollouts=2", f"hydra.run.dir={run}"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    metrics = json.loads((run / "metrics.json").read_text())
+    for key in ("noiseless_cost", "optimum", "iterations", "env_steps", "wall_time_s"):
+        assert key in metrics
+    assert metrics["iterations"] == 3 and metrics["optimum"] == pytest.approx(3.4903, abs=1e-3)
+    assert os.listdir(run / "tensorboard")
+    out = tmp_path / "eval"
+    r = subprocess.run([sys.executable, "evaluate.py", f"checkpoint={run / 'checkpoint.pt'}",
+                        "num_rollouts=50", f"hydra.run.dir={out}"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    ev = json.loads((out / "metrics.json").read_text())
+    assert ev["noiseless_cost"] == pytest.approx(metrics["noiseless_cost"], abs=1e-12)
+    assert ev["noisy_cost_se"] > 0 and ev["num_rollouts"] == 50
+    assert (out / "pendulum.png").stat().st_size > 10000
+    if str(ev["animation"]).startswith("skipped"):
+        assert "no offscreen OpenGL backend" in ev["animation"]
+    else:
+        assert (out / "pendulum.gif").stat().st_size > 1000
+    # bad input: one line, exit status 2
+    r = subprocess.run([sys.executable, "train.py", "problem=pendulum", "formulation=fe",
+                        f"hydra.run.dir={tmp_path / 'bad'}"], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith("error: ")
