@@ -165,9 +165,17 @@ def test_rbf_policy_grid_normalised_periodic_bounded():
     a, w, _ = random_states(300, seed=4)
     phi = p.basis(a, w)
     assert phi.shape == (300, 100) and torch.allclose(phi.sum(-1), torch.ones(300, dtype=torch.float64))
+    # the separable evaluation is the normalised mixture of the definition
+    d2 = ((wrap_angle(a.unsqueeze(-1) - p.centre_alpha) / p.scale_alpha) ** 2
+          + ((w.unsqueeze(-1) - p.centre_omega) / p.scale_omega) ** 2)
+    assert torch.allclose(phi, torch.softmax(-0.5 * d2, -1), atol=1e-14)
+    assert p.scale_alpha == pytest.approx(2 * math.pi / 10) and p.scale_omega == pytest.approx(16 / 9)
+    far = p.basis(torch.tensor([0.1]), torch.tensor([1e3]))             # stable far off the grid
+    assert torch.isfinite(far).all() and float(far.sum()) == pytest.approx(1.0)
     with torch.no_grad():
         p.theta.copy_(torch.randn(100, generator=torch.Generator().manual_seed(5), dtype=torch.float64) * 20)
     u = p.command(a, w)
+    assert torch.allclose(u, 5 * torch.tanh((phi @ p.theta.detach()) / 5), atol=1e-12)
     assert torch.allclose(u, p.command(a + 2 * math.pi, w), atol=1e-12)    # periodic in α
     assert u.abs().max() <= 5.0 and u.abs().max() > 4.0
     # a normalised mixture with all weights c commands u_max tanh(c/u_max) everywhere

@@ -58,7 +58,7 @@ class FiniteHorizonAlgoConfig:
     """Algorithm 1's loop (pendulum): k noisy rollouts -> direction -> line search on the
     noiseless cost (or a fixed step) -> θ update."""
     name: str = "nmdp_reinforce"
-    iterations: int = 400
+    iterations: int = 200
     num_rollouts: int = 100        # k noisy rollouts per iteration (per worker under torchrun)
     linesearch: LineSearch = LineSearch.crn      # the paper used noiseless (see docs/pendulum.md)
     ls_rollouts: int = 10          # linesearch=crn: noisy rollouts per candidate (common random numbers)
@@ -105,12 +105,12 @@ class ReinforceConfig(FiniteHorizonAlgoConfig):
 class PPOConfig:
     """torchrl's ClipPPOLoss with a Collector over the pendulum EnvBase (reward = −cost per step)."""
     name: str = "ppo"
-    env_steps: int = 4320000       # total environment steps (default: nmdp_reinforce's default run)
+    env_steps: int = 3800000       # total environment steps (default: nmdp_reinforce's default run)
     num_envs: int = 100            # environments stepped together (one batched EnvBase)
     frames_per_batch: int = 10000  # env steps per PPO iteration (num_envs whole episodes)
     epochs: int = 10
     minibatch: int = 1000
-    lr: float = 3e-4
+    lr: float = 1e-2                # Adam, actor (RBF weights) and critic; 3e-4 barely moves the RBF
     clip: float = 0.2
     gamma: float = 1.0             # finite horizon: the undiscounted sum is the objective
     gae_lambda: float = 0.95

@@ -55,15 +55,17 @@ class PendulumPolicy(nn.Module):
         ``theta`` None: this policy's own θ. ``theta`` (M, P): M policies, α of shape (M, ...)
         (row m of the states is evaluated with θ_m).
         """
-        t = torch.as_tensor(t, dtype=torch.long).expand(alpha.shape)
+        if self.time_varying:
+            t = torch.as_tensor(t, dtype=torch.long).expand(alpha.shape)
         if theta is None:
             shape = alpha.shape
             out = self.raw(self.theta.unsqueeze(0), alpha.reshape(1, -1), omega.reshape(1, -1),
-                           t.reshape(1, -1))
+                           t.reshape(1, -1) if self.time_varying else None)
             return self.squash(out).reshape(shape)
         M = theta.shape[0]
         shape = alpha.shape
-        out = self.raw(theta, alpha.reshape(M, -1), omega.reshape(M, -1), t.reshape(M, -1))
+        out = self.raw(theta, alpha.reshape(M, -1), omega.reshape(M, -1),
+                       t.reshape(M, -1) if self.time_varying else None)
         return self.squash(out).reshape(shape)
 
     def command_fn(self, theta: torch.Tensor | None = None):
@@ -95,31 +97,45 @@ class RBFPolicy(PendulumPolicy):
         blocks = horizon if time_varying else 1
         super().__init__(blocks * self.num_centres, u_max, horizon)
         self.time_varying = bool(time_varying)
+        self.n_alpha, self.n_omega = int(n_alpha), int(n_omega)
         a = -math.pi + 2 * math.pi * torch.arange(n_alpha, dtype=torch.float64) / n_alpha
         b = torch.linspace(-omega_max, omega_max, n_omega, dtype=torch.float64)
+        self.register_buffer("grid_alpha", a)
+        self.register_buffer("grid_omega", b)
         ca, cb = torch.meshgrid(a, b, indexing="ij")
-        self.register_buffer("centre_alpha", ca.reshape(-1))
+        self.register_buffer("centre_alpha", ca.reshape(-1))     # centre j = (i_α, i_ω) row-major
         self.register_buffer("centre_omega", cb.reshape(-1))
         self.scale_alpha = width * 2 * math.pi / n_alpha
         self.scale_omega = width * 2 * omega_max / (n_omega - 1)
 
+    def _factors(self, alpha: torch.Tensor, omega: torch.Tensor):
+        """The Gaussian is separable on the grid, exp(−(d_α² + d_ω²)/2) = e_α · e_ω: the two
+        factors (..., n_alpha), (..., n_omega); e_ω scaled by its row maximum (stable far off the grid)."""
+        da = wrap_angle(alpha.unsqueeze(-1) - self.grid_alpha) / self.scale_alpha
+        dw = (omega.unsqueeze(-1) - self.grid_omega) / self.scale_omega
+        ea = torch.exp(-0.5 * da * da)          # |d_α| <= π/s_α: no underflow
+        lw = -0.5 * dw * dw
+        ew = torch.exp(lw - lw.max(-1, keepdim=True).values)
+        return ea, ew
+
     def basis(self, alpha: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """Normalised activations φ(x), shape (..., n_alpha·n_omega), summing to 1."""
-        da = wrap_angle(alpha.unsqueeze(-1) - self.centre_alpha) / self.scale_alpha
-        dw = (omega.unsqueeze(-1) - self.centre_omega) / self.scale_omega
-        return torch.softmax(-0.5 * (da * da + dw * dw), -1)
-
-    def weights(self, theta: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """The weight vector in use for each state: (M, N, C) (time-varying) or (M, 1, C)."""
-        M = theta.shape[0]
-        if not self.time_varying:
-            return theta.view(M, 1, self.num_centres)
-        blocks = theta.view(M, self.horizon, self.num_centres)
-        t = t.clamp(0, self.horizon - 1)
-        return blocks[torch.arange(M).unsqueeze(1), t]
+        ea, ew = self._factors(alpha, omega)
+        phi = ea.unsqueeze(-1) * ew.unsqueeze(-2)
+        return (phi / (ea.sum(-1) * ew.sum(-1))[..., None, None]).flatten(-2)
 
     def raw(self, theta, alpha, omega, t):
-        return (self.basis(alpha, omega) * self.weights(theta, t)).sum(-1)
+        """Σ_j φ_j θ_j = e_αᵀ Θ e_ω / (Σ e_α Σ e_ω) with Θ the weights as an n_alpha × n_omega grid."""
+        M = theta.shape[0]
+        ea, ew = self._factors(alpha, omega)                       # (M, N, nα), (M, N, nω)
+        if self.time_varying:
+            W = theta.view(M, self.horizon, self.n_alpha, self.n_omega)
+            W = W[torch.arange(M).unsqueeze(1), t.clamp(0, self.horizon - 1)]   # (M, N, nα, nω)
+            num = torch.einsum("mni,mnij,mnj->mn", ea, W, ew)
+        else:
+            W = theta.view(M, self.n_alpha, self.n_omega)
+            num = (torch.matmul(ea, W) * ew).sum(-1)
+        return num / (ea.sum(-1) * ew.sum(-1))
 
     def command_jacobian(self, alpha: torch.Tensor, omega: torch.Tensor, t=0) -> torch.Tensor:
         """∂u_c/∂θ restricted to the weight block in use at (x, t): (..., C) = tanh' · φ(x).
@@ -193,3 +209,17 @@ def build_pendulum_policy(cfg, problem, generator: torch.Generator) -> PendulumP
         policy.init_(generator)
         return policy
     raise ConfigError(f"policy={name} is not a pendulum policy (rbf, pendulum_mlp)")
+
+
+class EnvCommand(nn.Module):
+    """A pendulum policy as a torchrl-style module: (state (..., 2), time t/T (..., 1)) -> action
+    (..., 1), the deterministic command. Wrap in ``TensorDictModule(EnvCommand(p),
+    in_keys=["state", "time"], out_keys=["action"])`` to drive :class:`PendulumEnv`."""
+
+    def __init__(self, policy: PendulumPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, state: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
+        t = torch.round(time.squeeze(-1) * self.policy.horizon).long()
+        return self.policy.command(state[..., 0], state[..., 1], t).unsqueeze(-1)
