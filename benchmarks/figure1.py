@@ -103,27 +103,34 @@ def plot(path: str, runs: list[dict], J: float, title: str) -> None:
     groups = {}
     for r in runs:
         groups.setdefault(r["name"], []).append(r)
-    fig, axes = plt.subplots(1, 2, figsize=(14, 5.5))
+    fig, axes = plt.subplots(1, 3, figsize=(19, 5.8))
     for k, (name, rs) in enumerate(sorted(groups.items())):
-        color = f"C{k}"
+        style = dict(color=f"C{k % 10}", ls="--" if name.startswith("noiseless/") else "-")
         C = np.array([r["costs"] for r in rs])
-        if not name.endswith("ppo"):
-            x = np.arange(C.shape[1])
-            axes[0].plot(x, C.mean(0), color=color, label=name)
-            axes[0].fill_between(x, C.min(0), C.max(0), color=color, alpha=0.15)
         S = np.array([r["env_steps"] for r in rs]).mean(0)
-        axes[1].plot(S, C.mean(0), color=color, label=name)
-        axes[1].fill_between(S, C.min(0), C.max(0), color=color, alpha=0.15)
+        panels = [(axes[2], S, C)]
+        if name != "ppo":
+            x = np.arange(C.shape[1])
+            panels += [(axes[0], x, C), (axes[1], x, C / J - 1)]
+        for ax, x, Y in panels:
+            if ax is axes[1]:
+                Y = C / J - 1
+            ax.plot(x, Y.mean(0), label=name, **style)
+            ax.fill_between(x, Y.min(0), Y.max(0), color=style["color"], alpha=0.12)
+    axes[0].axhline(J, color="k", lw=1.2, label=f"DP optimum J* = {J:.4f}")
+    axes[0].axhline(1.05 * J, color="k", ls=":", lw=0.8, label="1.05 J*")
+    axes[0].set(yscale="log", ylabel="noiseless cost", xlabel="iteration (100 noisy rollouts each)",
+                title="noiseless cost (mean over seeds, band min–max)")
+    axes[1].axhline(0.05, color="k", ls=":", lw=0.8, label="1.05 J*")
+    axes[1].axhline(0.01, color="k", ls="-.", lw=0.8, label="1.01 J*")
+    axes[1].set(yscale="log", ylabel="noiseless cost / J* − 1", xlabel="iteration",
+                title="excess over the DP optimum")
+    axes[2].axhline(J, color="k", lw=1.2, label="J*")
+    axes[2].set(yscale="log", ylabel="noiseless cost", xlabel="environment steps (rollouts + line search)",
+                title="per environment step (PPO included)")
     for ax in axes:
-        ax.axhline(J, color="k", ls="--", lw=1, label=f"DP optimum J* = {J:.4f}")
-        ax.axhline(1.05 * J, color="k", ls=":", lw=0.8, label="1.05 J*")
-        ax.set_yscale("log")
-        ax.set_ylabel("noiseless cost")
-        ax.legend(fontsize=7)
-    axes[0].set_xlabel("iteration (100 noisy rollouts each)")
-    axes[1].set_xlabel("environment steps (rollouts + line search)")
-    axes[0].set_title("mean over seeds, band = min–max")
-    fig.suptitle(title)
+        ax.legend(fontsize=6.5)
+    fig.suptitle(title + "   (solid: CRN line search, dashed: the paper's noiseless line search)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -131,6 +138,20 @@ def plot(path: str, runs: list[dict], J: float, title: str) -> None:
 
 def fmt(v, spec="{:.0f}"):
     return "-" if v is None else spec.format(v)
+
+
+def print_table(table: dict) -> None:
+    head = (f"{'algorithm':28s} {'final cost':>16s} {'x J*':>7s} {'it→1.05':>8s} {'it→1.01':>8s} "
+            f"{'steps→1.05':>11s} {'s→1.05':>7s} {'reached 1.05/1.01':>18s}")
+    print(head)
+    print("-" * len(head))
+    for name, row in sorted(table.items()):
+        print(f"{name:28s} {row['final_mean']:9.4f} ± {row['final_sd']:.4f} {row['final_over_J']:7.4f} "
+              f"{fmt(row['iters_to_105']):>8s} {fmt(row['iters_to_101']):>8s} "
+              f"{fmt(row['steps_to_105'], '{:.2e}'):>11s} {fmt(row['wall_to_105'], '{:.0f}'):>7s} "
+              f"{row['reached_105'] + ' / ' + row['reached_101']:>18s}")
+    print("(it→x: median over seeds of the first iteration at or below x·J*, '-' if half the seeds never "
+          "get there; s→1.05: wall seconds, 2 processes on a shared 2-core machine)")
 
 
 def main() -> None:
@@ -142,7 +163,15 @@ def main() -> None:
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--quick", action="store_true", help="2 seeds, 15 iterations, PPO 1 batch")
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "figure1.json"))
+    p.add_argument("--replot", action="store_true", help="redraw the PNG and table from --out")
     args = p.parse_args()
+    title = "Pendulum swing-up: {} seeds, 100 rollouts/iteration, same initial policy per seed"
+    if args.replot:
+        with open(args.out) as f:
+            d = json.load(f)
+        print_table(d["table"])
+        plot(os.path.splitext(args.out)[0] + ".png", d["runs"], d["J_star"], title.format(d["args"]["seeds"]))
+        return
     if args.quick:
         args.seeds, args.iterations = 2, 15
 
@@ -179,22 +208,13 @@ def main() -> None:
                   file=sys.stderr, flush=True)
     runs.sort(key=lambda r: (r["name"], r["seed"]))
     table = summarise(runs, J)
-    head = (f"{'algorithm':28s} {'final cost':>16s} {'x J*':>7s} {'it→1.05':>8s} {'it→1.01':>8s} "
-            f"{'steps→1.05':>11s} {'s→1.05':>7s} {'reached 1.05/1.01':>18s}")
-    print(head)
-    print("-" * len(head))
-    for name, row in sorted(table.items()):
-        print(f"{name:28s} {row['final_mean']:9.4f} ± {row['final_sd']:.4f} {row['final_over_J']:7.4f} "
-              f"{fmt(row['iters_to_105']):>8s} {fmt(row['iters_to_101']):>8s} "
-              f"{fmt(row['steps_to_105'], '{:.2e}'):>11s} {fmt(row['wall_to_105'], '{:.0f}'):>7s} "
-              f"{row['reached_105'] + ' / ' + row['reached_101']:>18s}")
-    print("(it→x: median over seeds of the first iteration at or below x·J*, '-' if half the seeds never get there)")
+    print_table(table)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"J_star": J, "args": vars(args), "table": table, "runs": runs,
                    "total_wall_s": time.perf_counter() - t0}, f)
     png = os.path.splitext(args.out)[0] + ".png"
-    plot(png, runs, J, f"Pendulum swing-up: {args.seeds} seeds, 100 rollouts/iteration, same initial policy per seed")
+    plot(png, runs, J, title.format(args.seeds))
     print(f"wrote {args.out} and {png}", file=sys.stderr)
 
 

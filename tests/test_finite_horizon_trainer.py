@@ -142,3 +142,36 @@ def test_cli_train_then_evaluate(tmp_path):
                         f"hydra.run.dir={tmp_path / 'bad'}"], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith("error: ")
+
+
+PPO_SMALL = ["algo=ppo", "algo.num_envs=4", "algo.frames_per_batch=400", "algo.minibatch=100",
+             "algo.epochs=2", "problem.horizon=100"]
+
+
+def test_ppo_trains_from_the_same_initial_policy_and_resumes(tmp_path):
+    fh = build_trainer(make_cfg(), str(tmp_path / "fh"))
+    ppo = build_trainer(make_cfg(*PPO_SMALL, "algo.env_steps=800"), str(tmp_path / "a"))
+    assert torch.equal(ppo.policy.theta, fh.theta)            # same random initial policy
+    assert ppo.noiseless_cost == fh.noiseless_cost
+    assert ppo.total_iterations == 2
+    m = ppo.fit()
+    assert m["env_steps"] == 800 and m["iterations"] == 2 and math.isfinite(m["noiseless_cost"])
+    assert not torch.equal(ppo.policy.theta, fh.theta)
+    half = build_trainer(make_cfg(*PPO_SMALL, "algo.env_steps=400"), str(tmp_path / "b"))
+    half.fit()
+    resumed = build_trainer(make_cfg(*PPO_SMALL, "algo.env_steps=800"), str(tmp_path / "c"))
+    resumed.restore(load_checkpoint(os.path.join(tmp_path / "b", "checkpoint.pt")))
+    m2 = resumed.fit()
+    assert torch.allclose(resumed.policy.theta, ppo.policy.theta, atol=1e-12, rtol=0)
+    assert m2["noiseless_cost"] == pytest.approx(m["noiseless_cost"], abs=1e-9)
+
+
+def test_noiseless_line_search_is_monotone_in_the_noiseless_cost(tmp_path):
+    """The paper's protocol: a step is taken only if the noiseless cost drops."""
+    trainer = build_trainer(make_cfg("algo.linesearch=noiseless", "algo.num_rollouts=20"), str(tmp_path))
+    costs = [trainer.noiseless_cost]
+    for i in range(6):
+        s = trainer.train_step(i)
+        costs.append(s["noiseless_cost"])
+        assert (s["step_size"] > 0) == (costs[-1] < costs[-2])
+    assert all(b <= a for a, b in zip(costs, costs[1:])) and costs[-1] < costs[0]

@@ -1,7 +1,14 @@
 """Finite-horizon estimators (MATH.md §3): NMDP-REINFORCE (Theorem 1) and its relatives.
 
-Every estimator here is written as a *surrogate*: a scalar whose autograd gradient with
-respect to θ is the estimate, so one backward pass serves any parameterisation.
+* gradients are written as *surrogates*: a scalar whose autograd gradient with respect to θ is
+  the estimate, so one backward pass serves any parameterisation —
+  :func:`theorem1_surrogate` (NMDP-REINFORCE), :func:`remark1_reinforce_surrogate` (classical);
+* the others take per-rollout scores ∇_θ log Π_θ(X_k) (K, P) and return a direction —
+  :func:`theorem2_gauss_newton_step`, :func:`theorem4_pi2_paper_direction`,
+  :func:`pi2_reference_direction` (basis activations instead of scores).
+
+Costs are costs (lower is better): g is ∇ of an expected cost and descent is θ − η g; PI²
+directions are updates to *add*.
 """
 
 from __future__ import annotations

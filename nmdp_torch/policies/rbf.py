@@ -107,10 +107,12 @@ class RBFPolicy(PendulumPolicy):
         self.register_buffer("centre_omega", cb.reshape(-1))
         self.scale_alpha = width * 2 * math.pi / n_alpha
         self.scale_omega = width * 2 * omega_max / (n_omega - 1)
+        self.omega_max = float(omega_max)
 
     def _factors(self, alpha: torch.Tensor, omega: torch.Tensor):
         """The Gaussian is separable on the grid, exp(−(d_α² + d_ω²)/2) = e_α · e_ω: the two
-        factors (..., n_alpha), (..., n_omega); e_ω scaled by its row maximum (stable far off the grid)."""
+        factors (..., n_alpha), (..., n_omega); e_ω scaled by its row maximum (cancelled by the
+        normalisation) so that it cannot underflow far off the grid."""
         da = wrap_angle(alpha.unsqueeze(-1) - self.grid_alpha) / self.scale_alpha
         dw = (omega.unsqueeze(-1) - self.grid_omega) / self.scale_omega
         ea = torch.exp(-0.5 * da * da)          # |d_α| <= π/s_α: no underflow

@@ -92,6 +92,7 @@ class PendulumSim:
         # mjSTATE_FULLPHYSICS is laid out as [time, qpos, qvel, ...]
         self.iq, self.iv = 1, 1 + self.model.nq
         self._models: dict[int, list] = {}
+        self._sensors: dict[tuple, np.ndarray] = {}
         self.inertia, self.mgl = self._constants()
 
     def _constants(self) -> tuple[float, float]:
@@ -102,6 +103,12 @@ class PendulumSim:
         M = np.zeros((self.model.nv, self.model.nv))
         mujoco.mj_fullM(self.model, d, M)
         return float(M[0, 0]), float(d.qfrc_bias[0])
+
+    def _no_sensors(self, n: int, nstep: int) -> np.ndarray:
+        key = (n, nstep)
+        if key not in self._sensors:
+            self._sensors[key] = np.empty((n, nstep, 0))
+        return self._sensors[key]
 
     def models(self, n: int) -> list:
         if n not in self._models:
@@ -117,7 +124,7 @@ class PendulumSim:
         n = state.shape[0]
         self._pool.rollout(self.models(n), self._data, state, torque, skip_checks=True, nstep=1,
                            control_spec=_CTRL, initial_warmstart=None, state=out,
-                           sensordata=np.empty((n, 1, 0)), chunk_size=None)
+                           sensordata=self._no_sensors(n, 1), chunk_size=None)
 
     def step(self, alpha, omega, torque):
         """One MuJoCo step from a batch of states under a batch of torques.
@@ -258,26 +265,26 @@ class PendulumProblem:
             raise ValueError(f"noise has {T} steps, the horizon is {self.horizon}")
         sim = self.sim
         extra = noise if action_noise is None else noise + action_noise
-        state = sim.new_state(k)
-        state[:, sim.iq], state[:, sim.iv] = self.alpha0, self.omega0
-        out = np.empty((k, 1, sim.nstate))
+        extra_tm = extra.T.contiguous()                       # (T, k): one contiguous row per step
+        # two MuJoCo state buffers used in turn (input of one step = output of the last)
+        bufs = [np.zeros((k, 1, sim.nstate)), np.zeros((k, 1, sim.nstate))]
+        bufs[0][:, 0, sim.iq], bufs[0][:, 0, sim.iv] = self.alpha0, self.omega0
+        views = [(torch.from_numpy(b[:, 0, sim.iq]), torch.from_numpy(b[:, 0, sim.iv])) for b in bufs]
         ctrl = np.empty((k, 1, 1))
-        alpha = torch.empty(k, T + 1, dtype=torch.float64)
-        omega = torch.empty(k, T + 1, dtype=torch.float64)
-        command = torch.empty(k, T, dtype=torch.float64)
-        a_now, w_now = torch.from_numpy(state[:, sim.iq]), torch.from_numpy(state[:, sim.iv])
-        a_out, w_out = torch.from_numpy(out[:, 0, sim.iq]), torch.from_numpy(out[:, 0, sim.iv])
         ctrl_t = torch.from_numpy(ctrl.reshape(k))
-        alpha[:, 0], omega[:, 0] = a_now, w_now
+        alpha = torch.empty(T + 1, k, dtype=torch.float64)    # time-major while stepping
+        omega = torch.empty(T + 1, k, dtype=torch.float64)
+        command = torch.empty(T, k, dtype=torch.float64)
+        alpha[0], omega[0] = views[0]
         with torch.no_grad():
             for t in range(T):
+                a_now, w_now = views[t % 2]
                 u_c = command_fn(a_now, w_now, t)
-                command[:, t] = u_c
-                torch.add(u_c, extra[:, t], out=ctrl_t)
-                sim.step_inplace(state, ctrl, out)
-                alpha[:, t + 1], omega[:, t + 1] = a_out, w_out
-                a_now.copy_(a_out)
-                w_now.copy_(w_out)
+                command[t] = u_c
+                torch.add(u_c, extra_tm[t], out=ctrl_t)
+                sim.step_inplace(bufs[t % 2].reshape(k, sim.nstate), ctrl, bufs[1 - t % 2])
+                alpha[t + 1], omega[t + 1] = views[1 - t % 2]
+        alpha, omega, command = alpha.T.contiguous(), omega.T.contiguous(), command.T.contiguous()
         torque = command + extra
         return Trajectory(alpha, omega, command, torque, noise, action_noise)
 
