@@ -104,8 +104,9 @@ def plot(path: str, runs: list[dict], J: float, title: str) -> None:
     for r in runs:
         groups.setdefault(r["name"], []).append(r)
     fig, axes = plt.subplots(1, 3, figsize=(19, 5.8))
-    for k, (name, rs) in enumerate(sorted(groups.items())):
-        style = dict(color=f"C{k % 10}", ls="--" if name.startswith("noiseless/") else "-")
+    colors = {algo: f"C{i}" for i, algo in enumerate(VARIANTS)}
+    for name, rs in sorted(groups.items()):
+        style = dict(color=colors.get(name.split("/")[-1], "k"), ls="--" if name.startswith("noiseless/") else "-")
         C = np.array([r["costs"] for r in rs])
         S = np.array([r["env_steps"] for r in rs]).mean(0)
         panels = [(axes[2], S, C)]

@@ -51,3 +51,18 @@ def test_partial_reset_and_action_clipping():
     env.reset(TensorDict({"_reset": torch.tensor([[True], [False], [False]])}, batch_size=[3]))
     assert env._t.tolist() == [0, 1, 1]                   # only the masked pendulum restarts
     assert env._omega[0] == 0 and torch.equal(env._omega[1:], before[1:])
+
+
+def test_throughput_benchmark_quick_smoke(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = tmp_path / "throughput.json"
+    r = subprocess.run([sys.executable, "benchmarks/throughput.py", "--quick", "--out", str(out)], cwd=root,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["k"] == 100 and row["engine_steps_per_s"] > 0 and 0 < row["engine_ratio"]
+    assert (tmp_path / "throughput.png").exists()
