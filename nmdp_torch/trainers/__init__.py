@@ -17,6 +17,11 @@ TRAINERS = {
     "actor_critic": "nmdp_torch.trainers.actor_critic:ActorCriticTrainer",
     "analytic": "nmdp_torch.trainers.lds:AnalyticLDSTrainer",
     "nmdp_reinforce_lds": "nmdp_torch.trainers.lds:SampledLDSTrainer",
+    "nmdp_reinforce": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",
+    "gauss_newton": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",
+    "pi2": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",
+    "reinforce": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",
+    "ppo": "nmdp_torch.trainers.ppo:PPOTrainer",
 }
 
 
