@@ -44,9 +44,9 @@ class LDSBackend(StrEnum):
     sparse = "sparse"
 
 
-class LDSBaseline(StrEnum):
-    loo = "loo"         # leave-one-out mean (unbiased)
-    mean = "mean"
+class Baseline(StrEnum):
+    loo = "loo"      # leave-one-out mean of the other rollouts (unbiased)
+    mean = "mean"    # batch mean (bias O(1/k))
     none = "none"
 
 
@@ -77,14 +77,10 @@ class NMDPReinforceLDSConfig:
     num_rollouts: int = 256        # trajectories per iteration (per worker under torchrun)
     optimizer: LDSSampledOptimizer = LDSSampledOptimizer.adam
     lr: float = 0.02
-    baseline: LDSBaseline = LDSBaseline.loo
+    baseline: Baseline = Baseline.loo
     causal: bool = True
     eval_every: int = 1            # iterations between exact evaluations of the current gains
     backend: LDSBackend = LDSBackend.auto
-class Baseline(StrEnum):
-    loo = "loo"      # leave-one-out mean of the other rollouts (unbiased)
-    mean = "mean"    # batch mean (bias O(1/k))
-    none = "none"
 
 
 class LineSearch(StrEnum):

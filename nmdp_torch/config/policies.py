@@ -44,6 +44,9 @@ class GainsPolicyConfig:
     masked: bool = True                   # keep the problem's sparsity mask (false: centralised)
     init: float = 0.0                     # initial value of every free gain entry
     riccati_init: bool = False            # start from the centralised Riccati gains on the mask (quadratic costs)
+
+
+@dataclass
 class RBFPolicyConfig:
     """Pendulum: normalised RBF mixture on an n_alpha × n_omega grid (paper §5.1)."""
     name: str = "rbf"

@@ -98,6 +98,9 @@ class LDSRingProblemConfig:
 class LDSFileProblemConfig:
     name: str = "lds_file"
     path: str = MISSING                   # a .npz in the format of docs/lds.md
+
+
+@dataclass
 class PendulumProblemConfig:
     """The MuJoCo pendulum swing-up (finite horizon; docs/pendulum.md)."""
     name: str = "pendulum"
