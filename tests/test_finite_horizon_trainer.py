@@ -10,7 +10,6 @@ import sys
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
 from nmdp_torch import config
 from nmdp_torch.checkpoint import load_checkpoint

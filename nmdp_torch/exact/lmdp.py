@@ -22,13 +22,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spl
 import torch
 from scipy.sparse import csgraph
 
 from ..problems.successors import segment_logsumexp
 from ..problems.tabular import TabularProblem
-from .evaluation import evaluate_policy, recurrent_state
+from .evaluation import evaluate_policy
 from .linalg import SparseSystem
 
 Z_MIN = 1e-250  # below this z-space solutions lose their digits to underflow
@@ -159,11 +158,15 @@ def _ih_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
         return v, "eigenvector"
     q = problem.q.numpy()
     path = _path_value(problem, q == q.min())
-    ok = torch.isfinite(partial) & (path > 1.0)
-    alpha = float((partial[ok] * path[ok]).sum() / (path[ok] ** 2).sum()) if bool(ok.any()) else 1.0
-    v, _, _ = _ih_scaled_eigenvector(problem, alpha * path, sigma=sigma)
-    if v is not None:
-        return v, "scaled-eigenvector"
+    for attempt in range(3):
+        # Inverse iteration settles components from the cheapest states outward: fit the
+        # path costs to the inner half of what has settled, then retry with that scaling.
+        settled = torch.isfinite(partial) & (partial < 0.5 * float(partial[torch.isfinite(partial)].max()))
+        ok = settled & (path > 1.0)
+        alpha = float((partial[ok] * path[ok]).sum() / (path[ok] ** 2).sum()) if bool(ok.any()) else 1.0
+        v, partial, sigma = _ih_scaled_eigenvector(problem, alpha * path, sigma=sigma)
+        if v is not None:
+            return v, "scaled-eigenvector"
     return path, "newton"
 
 

@@ -19,13 +19,13 @@ and the sampler the Monte Carlo checks and the sampled trainer use.
 from __future__ import annotations
 
 import os
-import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from ..errors import ConfigError, ProblemError, UserError
+from ..errors import ConfigError, ProblemError
+from .files import read_npz
 
 DTYPE = torch.float64
 SYM_TOL = 1e-10      # relative asymmetry tolerated in covariances and cost matrices
@@ -292,23 +292,15 @@ def load_lds_file(path: str) -> LDSProblem:
     (cost Σ_{t<T} x_tᵀQx_t + u_tᵀRu_t + x_TᵀQT x_T, u_t = K_t x_t the commanded control) or
     ``W`` (n,n) (terminal cost 1 − exp(−x_Tᵀ W x_T / 2)); optional ``mask`` (p,n) of 0/1 or bool.
     """
-    path = os.path.expanduser(path)
-    if not os.path.isfile(path):
-        raise UserError(f"problem file not found: {path}")
-    try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        raise UserError(f"cannot read {path} as a .npz file: {e}") from None
-    with data:
-        arrays = {k: np.asarray(data[k]) for k in data.files}
-    base = os.path.basename(path)
+    arrays = read_npz(path)
+    base = os.path.basename(os.path.expanduser(path))
     for key in FILE_REQUIRED:
         if key not in arrays:
             raise ProblemError(key, f"missing from {base} (needs {', '.join(FILE_REQUIRED)}, "
                                     f"and either Q, R, QT or W)")
     quadratic = [k for k in QUADRATIC_KEYS if k in arrays]
     if "W" in arrays and quadratic:
-        raise ProblemError("W", f"give either Q, R, QT (quadratic cost) or W (Gaussian cost), not both")
+        raise ProblemError("W", "give either Q, R, QT (quadratic cost) or W (Gaussian cost), not both")
     if "W" not in arrays and len(quadratic) < 3:
         missing = [k for k in QUADRATIC_KEYS if k not in arrays]
         raise ProblemError(missing[0], f"missing from {base}: a quadratic cost needs Q, R and QT "

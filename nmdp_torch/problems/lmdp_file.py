@@ -7,12 +7,12 @@ Keys: ``P0_indptr``, ``P0_indices``, ``P0_data`` (CSR of the n×n row-stochastic
 from __future__ import annotations
 
 import os
-import zipfile
 
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import ProblemError, UserError
+from ..errors import ProblemError
+from .files import read_npz
 from .tabular import TabularProblem, make_problem, validate_csr_structure
 
 REQUIRED = ("P0_indptr", "P0_indices", "P0_data", "q", "mu0", "terminal")
@@ -20,18 +20,10 @@ REQUIRED = ("P0_indptr", "P0_indices", "P0_data", "q", "mu0", "terminal")
 
 def load_lmdp_file(path: str, cost_type: str = "lmdp") -> TabularProblem:
     """Load and structurally check a problem file; call ``.validate(formulation, gamma)`` next."""
-    path = os.path.expanduser(path)
-    if not os.path.isfile(path):
-        raise UserError(f"problem file not found: {path}")
-    try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        raise UserError(f"cannot read {path} as a .npz file: {e}") from None
-    with data:
-        for key in REQUIRED:
-            if key not in data.files:
-                raise ProblemError(key, f"missing from {os.path.basename(path)} (needs {', '.join(REQUIRED)})")
-        arrays = {k: data[k] for k in data.files}
+    arrays = read_npz(path)
+    for key in REQUIRED:
+        if key not in arrays:
+            raise ProblemError(key, f"missing from {os.path.basename(path)} (needs {', '.join(REQUIRED)})")
     indptr = np.asarray(arrays["P0_indptr"])
     indices = np.asarray(arrays["P0_indices"])
     values = np.asarray(arrays["P0_data"])

@@ -38,4 +38,8 @@ def build_trainer(cfg: DictConfig, run_dir: str) -> Trainer:
     if cls.problems and problem not in cls.problems:
         raise ConfigError(f"algo={cfg.algo.name} does not train problem={problem} "
                           f"(it trains: {', '.join(cls.problems)})")
+    formulation = str(cfg.formulation.name)
+    if cls.formulations and formulation not in cls.formulations:
+        raise ConfigError(f"algo={cfg.algo.name} on problem={problem} needs formulation="
+                          f"{' or '.join(cls.formulations)} (got formulation={formulation})")
     return cls(cfg, run_dir)

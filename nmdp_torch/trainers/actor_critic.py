@@ -30,7 +30,7 @@ from ..config import value
 from ..critics import CriticBatch, build_tabular_critic
 from ..errors import ConfigError
 from ..exact import lmdp, nmdp
-from ..exact.evaluation import PolicyEvaluation, evaluate_policy, step_cost
+from ..exact.evaluation import evaluate_policy, step_cost
 from ..gradients.infinite_horizon import (exact_visitation, sampled_visitation, tabular_gradient,
                                          theorem8_w)
 from ..gradients.natural import natural_direction
@@ -59,13 +59,12 @@ CONVERGED = 1e-14   # exact gradients: a step that lowers J by less than this (r
 
 class ActorCriticTrainer(Trainer):
     problems = TABULAR
+    formulations = ("fe", "ihd", "ih")
     progress_keys = ("objective", "relative_gap", "grad_norm", "critic_error")
 
     def __init__(self, cfg, run_dir):
         super().__init__(cfg, run_dir)
         self.formulation = value(cfg.formulation.name)
-        if self.formulation not in ("fe", "ihd", "ih"):
-            raise ConfigError(f"algo=actor_critic needs formulation=fe, ihd or ih, got {self.formulation}")
         self.gamma = float(cfg.formulation.gamma) if self.formulation == "ihd" else None
         self.gbar = self.gamma if self.formulation == "ihd" else 1.0
         self.problem = build_tabular_problem(cfg.problem, cfg.formulation)

@@ -35,6 +35,8 @@ from ..logger import RunLogger
 class Trainer:
     #: problem names (cfg.problem.name) this family can train on
     problems: tuple[str, ...] = ()
+    #: formulations (cfg.formulation.name) it implements
+    formulations: tuple[str, ...] = ()
     #: scalars shown on the console progress line
     progress_keys: tuple[str, ...] = ()
 

@@ -49,14 +49,12 @@ class Batch:
 
 class FiniteHorizonTrainer(Trainer):
     problems = ("pendulum",)
+    formulations = ("fh",)
     progress_keys = ("noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s")
 
     def __init__(self, cfg: DictConfig, run_dir: str):
         super().__init__(cfg, run_dir)
         a = cfg.algo
-        if value(cfg.formulation.name) != "fh":
-            raise ConfigError(f"problem=pendulum is finite horizon: use formulation=fh "
-                              f"(got {value(cfg.formulation.name)})")
         if a.num_rollouts < 2:
             raise ConfigError(f"algo.num_rollouts must be >= 2, got {a.num_rollouts}")
         if value(a.linesearch) != "none" and (a.ls_candidates < 1 or not a.ls_factor > 1 or not a.initial_step > 0

@@ -38,12 +38,11 @@ class LDSTrainer(Trainer):
     """What both LDS algorithms share: the problem, the gains, the exact cost, the report."""
 
     problems = ("lds", "lds_ring", "lds_file")
+    formulations = ("fh",)
     progress_keys = ("cost", "grad_norm", "relative_gap", "gap_to_riccati")
 
     def __init__(self, cfg: DictConfig, run_dir: str):
         super().__init__(cfg, run_dir)
-        if value(cfg.formulation.name) != "fh":
-            raise ConfigError(f"problem={cfg.problem.name} is finite horizon: use formulation=fh")
         if value(cfg.critic.name) != "none":
             raise ConfigError(f"problem={cfg.problem.name} needs no critic: use critic=none")
         if str(cfg.device) != "cpu":

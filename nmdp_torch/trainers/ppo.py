@@ -22,7 +22,6 @@ from omegaconf import DictConfig
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from ..config import value
 from ..errors import ConfigError
 from ..exact.pendulum_dp import load_reference
 from ..policies.rbf import build_pendulum_policy
@@ -67,6 +66,7 @@ class Critic(nn.Module):
 
 class PPOTrainer(Trainer):
     problems = ("pendulum",)
+    formulations = ("fh",)
     progress_keys = ("noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s")
 
     def __init__(self, cfg: DictConfig, run_dir: str):
@@ -77,9 +77,6 @@ class PPOTrainer(Trainer):
         from torchrl.objectives.value import GAE
 
         a = cfg.algo
-        if value(cfg.formulation.name) != "fh":
-            raise ConfigError(f"problem=pendulum is finite horizon: use formulation=fh "
-                              f"(got {value(cfg.formulation.name)})")
         self.problem = PendulumProblem.from_config(cfg.problem)
         T = self.problem.horizon
         if a.frames_per_batch % (a.num_envs * T) != 0:
