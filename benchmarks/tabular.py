@@ -55,13 +55,15 @@ def main() -> None:
     ap.add_argument("--sides", type=int, nargs="+", default=[10, 32, 100, 316, 1000])
     ap.add_argument("--max-train-side", type=int, default=316)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--formulations", nargs="+", default=["fe", "ihd", "ih"])
+    ap.add_argument("--name", default="tabular", help="results file benchmarks/results/NAME.json")
     args = ap.parse_args()
     if args.quick:
         args.sides, args.max_train_side = [10, 32], 32
     torch.set_num_threads(1)
     rows = []
     for side in args.sides:
-        for form in ("fe", "ihd", "ih"):
+        for form in args.formulations:
             t = time.perf_counter()
             p = grid_world(side, side, formulation=form).validate(form, GAMMA)
             build = time.perf_counter() - t
@@ -74,10 +76,11 @@ def main() -> None:
                 row.update(train_exact(side, form))
             rows.append(row)
             print(table([row], list(row)), flush=True)
+            write_results(args.name, {"gamma": GAMMA, "rows": rows, "complete": False})  # keep what is done
     cols = ["states", "formulation", "solve_s", "method", "newton_steps", "residual", "train_s",
             "train_iterations", "train_gap"]
     print("\n" + table(rows, cols))
-    print("wrote", write_results("tabular", {"gamma": GAMMA, "rows": rows}))
+    print("wrote", write_results(args.name, {"gamma": GAMMA, "rows": rows, "complete": True}))
 
 
 if __name__ == "__main__":

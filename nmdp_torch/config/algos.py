@@ -161,8 +161,39 @@ class PPOConfig:
     max_grad_norm: float = 1.0
 
 
+class CandidateScheme(StrEnum):
+    random = "random"                 # M draws from P0 (self-normalised estimates)
+    gauss_hermite = "gauss_hermite"   # M Gauss–Hermite nodes over the 1-D noise (deterministic)
+
+
+@dataclass
+class CandidateActorCriticConfig:
+    """Theorem 8 actor-critic on a continuous LMDP (pendulum_lmdp): the tilt realised by M
+    candidate successors per state (MATH.md §7)."""
+    name: str = "candidate_actor_critic"
+    candidate_scheme: CandidateScheme = CandidateScheme.gauss_hermite
+    candidates: int = 16           # M candidate successors per visited state
+    optimizer: Optimizer = Optimizer.natural   # natural (CG + KL trust region) or adam
+    lr: float = 1.0                # natural: first trial step (fraction of F⁻¹g); adam: learning rate
+    max_kl: Optional[float] = 0.02  # trust region: mean KL(Π_old‖Π_new) per visited state ...
+    max_kl_final: Optional[float] = 0.002  # ... shrinking to this by the last iteration (cosine);
+                                   # null: constant. Late noisy steps then cannot undo the progress
+    cg_iterations: int = 10
+    cg_damping: float = 1e-3       # F + damping·I, relative to Σμ
+    fisher_sources: int = 512      # visited states subsampled for Fisher products and the trust region
+    iterations: int = 150
+    num_trajectories: int = 64     # rollouts per iteration (per worker under torchrun)
+    horizon: int = 300             # steps per rollout (FE stops at exit)
+    burn_in: int = 100             # IH: steps before visits count as stationary
+    eval_rollouts: int = 256       # final Monte Carlo evaluation of J (metrics.json)
+    eval_candidates: int = 256     # ... next states by resampling this many P0 draws (SIR; 64 is biased high on IHD)
+    eval_kl_nodes: int = 32        # ... KL(Π‖P0) per step by this many Gauss–Hermite nodes
+    eval_burn_in: int = 200        # ... IH: steps discarded before averaging
+
+
 SCHEMAS = {
     "actor_critic": ActorCriticConfig,
+    "candidate_actor_critic": CandidateActorCriticConfig,
     "analytic": AnalyticConfig,
     "nmdp_reinforce_lds": NMDPReinforceLDSConfig,
     "nmdp_reinforce": NMDPReinforceConfig,

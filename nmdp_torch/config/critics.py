@@ -12,6 +12,7 @@ from .policies import Activation
 class LinearFeatures(StrEnum):
     one_hot = "one_hot"   # exact representation on tables
     problem = "problem"   # the problem's own state features (plus a constant)
+    rbf = "rbf"           # normalised Gaussian RBFs on an (α, ω) grid (continuous pendulum)
 
 
 @dataclass
@@ -29,6 +30,8 @@ class LSTDCriticConfig:
     features: LinearFeatures = LinearFeatures.one_hot
     memory: float = 0.9                   # forgetting factor for A, b across iterations (0: this batch)
     memory_max_kl: float = 0.01           # ... reused only after a policy step with KL below this
+    rbf_centres: List[int] = field(default_factory=lambda: [12, 12])  # features=rbf: α × ω centres
+    rbf_omega_max: float = 8.0            # features=rbf: centres span ω ∈ [−rbf_omega_max, rbf_omega_max]
 
 
 @dataclass

@@ -114,6 +114,20 @@ class PendulumProblemConfig:
     nthread: int = 0                      # MuJoCo rollout threads (0: the calling thread)
 
 
+@dataclass
+class PendulumLMDPProblemConfig:
+    """The MuJoCo pendulum as a continuous LMDP (infinite horizon; docs/pendulum_lmdp.md)."""
+    name: str = "pendulum_lmdp"
+    dt: float = 0.05                      # MuJoCo timestep (Euler integrator)
+    sigma0: float = 2.0                   # passive torque noise ε ~ N(0, σ0²/dt)
+    state_cost: float = 0.3               # q(x) = state_cost · (1 + cos α) per step
+    terminal_angle: float = 0.3           # first exit: |α − π| < terminal_angle ...
+    terminal_speed: float = 1.0           # ... and |ω| < terminal_speed
+    alpha0: float = 0.0                   # start: hanging down, at rest
+    omega0: float = 0.0
+    omega_scale: float = 8.0              # features (cos α, sin α, ω/omega_scale)
+
+
 SCHEMAS = {
     "grid": GridProblemConfig,
     "random_graph": RandomGraphProblemConfig,
@@ -122,4 +136,5 @@ SCHEMAS = {
     "lds_ring": LDSRingProblemConfig,
     "lds_file": LDSFileProblemConfig,
     "pendulum": PendulumProblemConfig,
+    "pendulum_lmdp": PendulumLMDPProblemConfig,
 }

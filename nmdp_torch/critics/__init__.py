@@ -16,12 +16,14 @@ from .lstd import LSTDCritic
 from .td import TDCritic
 
 __all__ = ["Critic", "CriticBatch", "ExactCritic", "LSTDCritic", "TDCritic", "build_tabular_critic",
-           "linear_features"]
+           "build_continuous_critic", "linear_features"]
 
 
 def linear_features(problem: TabularProblem, kind: str) -> torch.Tensor:
     if kind == "one_hot":
         return torch.eye(problem.n, dtype=torch.float64)
+    if kind == "rbf":
+        raise ConfigError("critic.features=rbf is for continuous problems (problem=pendulum_lmdp)")
     if problem.features is None:
         raise ConfigError("critic.features=problem needs state features; this problem has none")
     return torch.cat([problem.features, torch.ones(problem.n, 1, dtype=torch.float64)], 1)
@@ -47,3 +49,28 @@ def build_tabular_critic(cfg: DictConfig, problem: TabularProblem, formulation: 
                         lr=cfg.lr, epochs=cfg.epochs, minibatch=cfg.minibatch,
                         generator=generator(seed, "critic"))
     raise ConfigError(f"critic={name} does not apply to tabular problems (exact, lstd, td)")
+
+
+def build_continuous_critic(cfg: DictConfig, problem, formulation: str, gamma: float | None,
+                            seed: int) -> Critic:
+    """A critic for continuous states (``problem=pendulum_lmdp``): neural TD(λ) on the
+    problem's features, or LSTD(λ) on a normalised RBF grid over (α, ω) plus a constant."""
+    name = cfg.name
+    if name == "td":
+        torch.manual_seed(seed)
+        net = mlp(problem.features(problem.start).shape[-1], list(cfg.hidden), 1, value(cfg.activation))
+        return TDCritic(net, problem.features, formulation, gamma, lam=cfg.lam, lr=cfg.lr, epochs=cfg.epochs,
+                        minibatch=cfg.minibatch, generator=generator(seed, "critic"))
+    if name == "lstd":
+        if value(cfg.features) != "rbf":
+            raise ConfigError(f"critic=lstd on problem={problem.name} needs critic.features=rbf "
+                              f"(got {value(cfg.features)})")
+        from ..policies.rbf import RBFBasis
+        basis = RBFBasis(*cfg.rbf_centres, omega_max=cfg.rbf_omega_max)
+
+        def phi(states: torch.Tensor) -> torch.Tensor:
+            b = basis(states[..., 0], states[..., 1])
+            return torch.cat([b, torch.ones_like(b[..., :1])], -1)
+        return LSTDCritic(phi, formulation, gamma, lam=cfg.lam, ridge=cfg.ridge, memory=cfg.memory,
+                          dim=basis.size + 1)
+    raise ConfigError(f"critic={name} does not apply to problem={problem.name} (td, lstd with features=rbf)")

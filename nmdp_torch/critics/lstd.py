@@ -21,6 +21,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 from .. import distributed
@@ -30,16 +32,21 @@ MAX_FEATURES = 5000
 
 
 class LSTDCritic(Critic):
-    def __init__(self, features: torch.Tensor, formulation: str, gamma: float | None,
-                 lam: float = 0.9, ridge: float = 1e-3, memory: float = 0.0):
-        """``features``: (n, d) table of φ(x) for every tabular state."""
+    def __init__(self, features: torch.Tensor | Callable[[torch.Tensor], torch.Tensor], formulation: str,
+                 gamma: float | None, lam: float = 0.9, ridge: float = 1e-3, memory: float = 0.0,
+                 dim: int | None = None):
+        """``features``: an (n, d) table of φ(x) for every tabular state, or a function from
+        states (..., state dims) to (..., d) for continuous states (then give ``dim`` = d)."""
         super().__init__(formulation, gamma)
-        if features.shape[1] > MAX_FEATURES:
-            raise ValueError(f"LSTD with {features.shape[1]} features needs a dense {features.shape[1]}² "
+        if callable(features) and not isinstance(features, torch.Tensor):
+            self.phi, d = features, int(dim)
+        else:
+            table = features.to(torch.float64)
+            self.phi, d = (lambda s: table[s]), table.shape[1]
+        if d > MAX_FEATURES:
+            raise ValueError(f"LSTD with {d} features needs a dense {d}² "
                              f"matrix; use critic=td or critic=exact (or fewer features)")
-        self.phi = features.to(torch.float64)
         self.lam, self.ridge, self.memory = float(lam), float(ridge), float(memory)
-        d = self.phi.shape[1]
         self.w = torch.zeros(d, dtype=torch.float64)
         zeros = lambda *s: torch.zeros(*s, dtype=torch.float64)
         # Running statistics A, b, z = Σ e_t, ψ-sums and counts.
@@ -48,7 +55,7 @@ class LSTDCritic(Critic):
 
     def batch_statistics(self, batch: CriticBatch) -> dict[str, torch.Tensor]:
         g, lam = self.gamma, self.lam
-        d = self.phi.shape[1]
+        d = self.w.shape[0]
         A = torch.zeros(d, d, dtype=torch.float64)
         b = torch.zeros(d, dtype=torch.float64)
         z = torch.zeros(d, dtype=torch.float64)
@@ -58,9 +65,9 @@ class LSTDCritic(Critic):
             act = batch.active[:, t]
             if not bool(act.any()):
                 break
-            phi_t = self.phi[batch.states[:, t]] * act[:, None]
+            phi_t = self.phi(batch.states[:, t]) * act[:, None]
             exit_ = batch.terminal_next[:, t]
-            phi_next = self.phi[batch.states[:, t + 1]] * (act & ~exit_)[:, None]
+            phi_next = self.phi(batch.states[:, t + 1]) * (act & ~exit_)[:, None]
             c = (batch.cost[:, t] + g * torch.where(exit_, batch.terminal_value[:, t], 0.0)) * act
             e = (g * lam) * e * act[:, None] + phi_t
             A += e.T @ (phi_t - g * phi_next)
@@ -68,9 +75,9 @@ class LSTDCritic(Critic):
             z += e.sum(0)
             e = e * (act & ~exit_)[:, None]       # traces end with the episode
         stationary = batch.states[:, :-1][batch.stationary & batch.active]
-        return {"A": A, "b": b, "z": z, "psi": self.phi[stationary].sum(0),
+        return {"A": A, "b": b, "z": z, "psi": self.phi(stationary).sum(0),
                 "N": torch.tensor([float(batch.num)], dtype=torch.float64),
-                "Ns": torch.tensor([float(stationary.numel())], dtype=torch.float64)}
+                "Ns": torch.tensor([float(stationary.shape[0])], dtype=torch.float64)}
 
     def fit(self, batch: CriticBatch, reuse: bool = True) -> dict[str, float]:
         """Fit to ``batch``; with ``reuse`` (and memory > 0) keep the discounted older statistics."""
@@ -81,7 +88,7 @@ class LSTDCritic(Critic):
         self.stats = {k: m * self.stats[k] + new[k] for k in new}
         S = self.stats
         N = max(float(S["N"]), 1.0)
-        d = self.phi.shape[1]
+        d = self.w.shape[0]
         A = S["A"] / N + self.ridge * torch.eye(d, dtype=torch.float64)
         rhs = S["b"] / N + self.ridge * self.w
         if self.formulation != "ih":
@@ -95,7 +102,7 @@ class LSTDCritic(Critic):
         return {"critic_rho": self.rho}
 
     def values(self, states: torch.Tensor) -> torch.Tensor:
-        return self.phi[states] @ self.w
+        return self.phi(states) @ self.w
 
     def state_dict(self) -> dict:
         return {"w": self.w, "rho": self.rho, **{f"stat_{k}": v for k, v in self.stats.items()}}

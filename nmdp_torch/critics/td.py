@@ -81,7 +81,7 @@ class TDCritic(Critic):
         if self.formulation == "ih":
             visited = batch.states[:, :-1][batch.stationary & batch.active]
             with torch.no_grad():
-                t = torch.tensor([float(self._v(visited).sum()), float(visited.numel())], dtype=torch.float64)
+                t = torch.tensor([float(self._v(visited).sum()), float(visited.shape[0])], dtype=torch.float64)
             distributed.all_reduce_sum(t)
             self.offset = float(t[0] / t[1]) if t[1] > 0 else 0.0
         out = {"critic_td_loss": total / max(1, x.shape[0])}
@@ -90,10 +90,15 @@ class TDCritic(Critic):
         return out
 
     def state_dict(self) -> dict:
-        return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
-                "offset": self.offset, "rho": self.rho}
+        state = {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
+                 "offset": self.offset, "rho": self.rho}
+        if self.generator is not None:   # the minibatch order: a resumed run repeats the uninterrupted one
+            state["generator"] = self.generator.get_state()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.net.load_state_dict(state["net"])
         self.opt.load_state_dict(state["opt"])
         self.offset, self.rho = float(state["offset"]), float(state["rho"])
+        if self.generator is not None and "generator" in state:
+            self.generator.set_state(state["generator"])

@@ -197,7 +197,10 @@ def _ih_scaled_eigenvector(problem: TabularProblem, s: torch.Tensor, max_iterati
     sigma = float(np.max(G @ y)) if sigma is None else sigma
     system, system_sigma = None, None
     for _ in range(max_iterations):
-        if sigma != system_sigma:     # refactor only while the shift still moves
+        # Refactor only while the shift still moves appreciably: once σ is within 1e-9 of
+        # itself, inverse iteration with the slightly larger (still ≥ λ) factored shift
+        # converges at ratio (σ − λ)/(σ − λ₂) ≈ 0 anyway, and each LU costs seconds at 10⁶ states.
+        if system is None or system_sigma - sigma > 1e-9 * abs(sigma):
             system, system_sigma = SparseSystem(sigma * I - G, method="direct"), sigma
         x = system.solve(y)
         if not np.all(np.isfinite(x)) or np.min(x) <= 0:
@@ -270,3 +273,58 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
     method = method if it == 0 else f"{method}+newton" if method != "newton" else "newton"
     return Solution(v=v, tilt=g * v, objective=ev.objective, log_pi=log_pi, residual=res,
                     iterations=it, method=method, rho=ev.rho)
+
+
+def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
+                       tol: float = 1e-10, max_iterations: int = 200_000, v0: torch.Tensor | None = None,
+                       progress=None) -> Solution:
+    """The same optimum by fixed-point iteration in log space, for problems whose sparse LU
+    fills in too much (wide 2-D stencils such as the discretised pendulum):
+
+        v ← T(v) = q − log G[exp(−ḡ v)]     (FE: v = q on 𝒯;  IH: v ← T(v) − T(v)(x_ref))
+
+    T is a γ-contraction for IHD; for FE and IH the iteration is value iteration on the
+    LMDP (IH: relative value iteration, c* = T(v)(x_ref) − v(x_ref) at the fixed point). Each
+    sweep is one sparse mat-vec. Stops when the Bellman residual max|T(v) − v (− c*)| is below
+    ``tol`` × max(1, max|v|). IH returns v with v(x_ref) = 0, x_ref the cheapest state.
+    ``v0`` warm-starts (e.g. a coarser grid's solution); ``progress(it, residual)`` is called
+    every 1000 sweeps.
+    """
+    if problem.cost_type != "lmdp":
+        raise ValueError("solve_by_iteration() is for LMDP costs")
+    g = gbar(formulation, gamma)
+    P = problem.scipy_P0()
+    q = problem.q.numpy()
+    term = problem.terminal.numpy() if formulation == "fe" else np.zeros(problem.n, dtype=bool)
+    v = q.copy() if v0 is None else np.asarray(v0, dtype=np.float64).copy()
+    v[term] = q[term]
+    ref = int(np.argmin(np.where(term, np.inf, q))) if formulation == "ih" else 0
+    res, rho = np.inf, None
+
+    def T(v):
+        m = v.min()
+        return q - np.log(P @ np.exp(-g * (v - m))) + g * m
+
+    for it in range(1, max_iterations + 1):
+        tv = T(v)
+        tv[term] = q[term]
+        if formulation == "ih":
+            rho = float(tv[ref] - v[ref])
+            tv -= tv[ref]
+            r = np.abs(tv - v).max()
+        else:
+            r = np.abs(tv - v).max()
+        v = tv
+        scale = max(1.0, float(np.abs(v).max()))
+        if progress is not None and it % 1000 == 0:
+            progress(it, r / scale)
+        if r <= tol * scale:
+            res = r
+            break
+    else:
+        res = r
+    vt = torch.from_numpy(v)
+    log_pi = tilted_log_pi(problem, g * vt)
+    objective = rho if formulation == "ih" else float(problem.mu0 @ vt)
+    return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=float(res),
+                    iterations=it, method="value-iteration", rho=rho)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import torch
 from omegaconf import DictConfig
 
 from ..errors import ConfigError
@@ -10,7 +11,7 @@ from .tilted import (EdgeLogitPolicy, FeatureMLPTilt, LookupFeatures, TableTilt,
                      mlp)
 
 __all__ = ["TiltedPolicy", "TableTilt", "FeatureMLPTilt", "LookupFeatures", "EdgeLogitPolicy",
-           "mlp", "build_tabular_policy"]
+           "mlp", "build_tabular_policy", "build_continuous_policy"]
 
 
 def build_tabular_policy(cfg: DictConfig, problem: TabularProblem):
@@ -28,3 +29,17 @@ def build_tabular_policy(cfg: DictConfig, problem: TabularProblem):
     if name == "edge":
         return EdgeLogitPolicy(problem.nnz)
     raise ConfigError(f"policy={name} is not a tabular policy (table, mlp, edge)")
+
+
+def build_continuous_policy(cfg: DictConfig, problem):
+    """A tilted policy for a continuous LMDP: f_θ an MLP on the problem's features
+    (the pendulum: (cos α, sin α, ω/8)). The last layer starts at zero, so training starts
+    from the passive dynamics (f = 0), as on tables."""
+    if cfg.name != "mlp":
+        raise ConfigError(f"policy={cfg.name} does not apply to problem={problem.name} (use policy=mlp)")
+    dim = problem.features(problem.start).shape[-1]
+    tilt = FeatureMLPTilt(problem.features, dim, list(cfg.hidden), str(getattr(cfg.activation, "value", cfg.activation)))
+    last = tilt.net[-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)
+    return TiltedPolicy(tilt)

@@ -80,23 +80,19 @@ class PendulumPolicy(nn.Module):
         return type(self).__name__
 
 
-class RBFPolicy(PendulumPolicy):
-    """Normalised Gaussian RBF mixture: u_c = u_max tanh(Σ_j φ_j(x) θ_j / u_max),
-    φ_j = exp(−d_j²/2) / Σ_i exp(−d_i²/2), d_j² = (wrap(α − a_j)/s_α)² + ((ω − b_j)/s_ω)².
+class RBFBasis(nn.Module):
+    """Normalised Gaussian RBFs on an (α, ω) grid: φ_j = exp(−d_j²/2) / Σ_i exp(−d_i²/2),
+    d_j² = (wrap(α − a_j)/s_α)² + ((ω − b_j)/s_ω)².
 
     Centres: ``n_alpha`` angles spaced 2π/n_alpha over [−π, π) (periodic) × ``n_omega``
     velocities evenly over [−omega_max, omega_max]; widths = ``width`` × grid spacing.
-    With ``time_varying`` θ has one block of n_alpha·n_omega weights per time step.
+    The features of the RBF policy and of the pendulum LMDP's LSTD critic.
     """
 
-    def __init__(self, u_max: float, horizon: int, n_alpha: int = 10, n_omega: int = 10,
-                 omega_max: float = 8.0, width: float = 1.0, time_varying: bool = False):
+    def __init__(self, n_alpha: int = 10, n_omega: int = 10, omega_max: float = 8.0, width: float = 1.0):
         if n_alpha < 1 or n_omega < 2 or not omega_max > 0 or not width > 0:
-            raise ConfigError("policy=rbf needs n_alpha >= 1, n_omega >= 2, omega_max > 0, width > 0")
-        self.num_centres = n_alpha * n_omega
-        blocks = horizon if time_varying else 1
-        super().__init__(blocks * self.num_centres, u_max, horizon)
-        self.time_varying = bool(time_varying)
+            raise ConfigError("an RBF grid needs n_alpha >= 1, n_omega >= 2, omega_max > 0, width > 0")
+        super().__init__()
         self.n_alpha, self.n_omega = int(n_alpha), int(n_omega)
         a = -math.pi + 2 * math.pi * torch.arange(n_alpha, dtype=torch.float64) / n_alpha
         b = torch.linspace(-omega_max, omega_max, n_omega, dtype=torch.float64)
@@ -109,6 +105,10 @@ class RBFPolicy(PendulumPolicy):
         self.scale_omega = width * 2 * omega_max / (n_omega - 1)
         self.omega_max = float(omega_max)
 
+    @property
+    def size(self) -> int:
+        return self.n_alpha * self.n_omega
+
     def _factors(self, alpha: torch.Tensor, omega: torch.Tensor):
         """The Gaussian is separable on the grid, exp(−(d_α² + d_ω²)/2) = e_α · e_ω: the two
         factors (..., n_alpha), (..., n_omega); e_ω scaled by its row maximum (cancelled by the
@@ -120,11 +120,45 @@ class RBFPolicy(PendulumPolicy):
         ew = torch.exp(lw - lw.max(-1, keepdim=True).values)
         return ea, ew
 
-    def basis(self, alpha: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+    def forward(self, alpha: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """Normalised activations φ(x), shape (..., n_alpha·n_omega), summing to 1."""
         ea, ew = self._factors(alpha, omega)
         phi = ea.unsqueeze(-1) * ew.unsqueeze(-2)
         return (phi / (ea.sum(-1) * ew.sum(-1))[..., None, None]).flatten(-2)
+
+
+class RBFPolicy(PendulumPolicy):
+    """Normalised Gaussian RBF mixture (:class:`RBFBasis`): u_c = u_max tanh(Σ_j φ_j(x) θ_j / u_max).
+    With ``time_varying`` θ has one block of n_alpha·n_omega weights per time step.
+    """
+
+    def __init__(self, u_max: float, horizon: int, n_alpha: int = 10, n_omega: int = 10,
+                 omega_max: float = 8.0, width: float = 1.0, time_varying: bool = False):
+        if n_alpha < 1 or n_omega < 2 or not omega_max > 0 or not width > 0:
+            raise ConfigError("policy=rbf needs n_alpha >= 1, n_omega >= 2, omega_max > 0, width > 0")
+        blocks = horizon if time_varying else 1
+        super().__init__(blocks * n_alpha * n_omega, u_max, horizon)
+        self.rbf = RBFBasis(n_alpha, n_omega, omega_max, width)
+        self.num_centres = self.rbf.size
+        self.time_varying = bool(time_varying)
+        self.n_alpha, self.n_omega = int(n_alpha), int(n_omega)
+        self.scale_alpha, self.scale_omega = self.rbf.scale_alpha, self.rbf.scale_omega
+        self.omega_max = self.rbf.omega_max
+
+    @property
+    def centre_alpha(self) -> torch.Tensor:
+        return self.rbf.centre_alpha
+
+    @property
+    def centre_omega(self) -> torch.Tensor:
+        return self.rbf.centre_omega
+
+    def _factors(self, alpha: torch.Tensor, omega: torch.Tensor):
+        return self.rbf._factors(alpha, omega)
+
+    def basis(self, alpha: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """Normalised activations φ(x), shape (..., n_alpha·n_omega), summing to 1."""
+        return self.rbf(alpha, omega)
 
     def raw(self, theta, alpha, omega, t):
         """Σ_j φ_j θ_j = e_αᵀ Θ e_ω / (Σ e_α Σ e_ω) with Θ the weights as an n_alpha × n_omega grid."""

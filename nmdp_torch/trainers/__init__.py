@@ -15,6 +15,7 @@ from .base import Trainer
 #: algo name -> "module:Class"
 TRAINERS = {
     "actor_critic": "nmdp_torch.trainers.actor_critic:ActorCriticTrainer",
+    "candidate_actor_critic": "nmdp_torch.trainers.candidates:CandidateActorCriticTrainer",
     "analytic": "nmdp_torch.trainers.lds:AnalyticLDSTrainer",
     "nmdp_reinforce_lds": "nmdp_torch.trainers.lds:SampledLDSTrainer",
     "nmdp_reinforce": "nmdp_torch.trainers.finite_horizon:FiniteHorizonTrainer",

@@ -125,10 +125,7 @@ class ActorCriticTrainer(Trainer):
 
     def step_kl(self, step: GradientStep, before: torch.Tensor) -> float:
         """How far the policy just moved: the μ-averaged KL(Π_old ‖ Π_new) over visited states."""
-        with torch.no_grad():
-            after = self.policy.log_prob(step.succ)
-        weights = step.mu / step.mu.sum()
-        return distributed.all_reduce_mean_scalar(float(weights @ step.succ.expect(torch.exp(before), before - after)))
+        return mean_step_kl(self.policy, step.succ, step.mu, before)
 
     def edge_log_probs(self) -> torch.Tensor:
         with torch.no_grad():
@@ -198,20 +195,9 @@ class ActorCriticTrainer(Trainer):
                 p.sub_(eta * d)
 
     def trust_region_step(self, direction: list[torch.Tensor], step: GradientStep, before: torch.Tensor,
-                          eta: float, max_halvings: int = 20) -> float:
-        """θ ← θ − η d, halving η until the step's KL (:meth:`step_kl`) is at most
-        ``algo.max_kl`` (a TRPO-style trust region: one bad critic fit cannot throw the
-        policy far). Returns the step size taken."""
-        max_kl = self.cfg.algo.max_kl
-        start = [p.detach().clone() for p in self.params]
-        for _ in range(max_halvings):
-            with torch.no_grad():
-                for p, p0, d in zip(self.params, start, direction):
-                    p.copy_(p0 - eta * d)
-            if max_kl is None or self.step_kl(step, before) <= max_kl:
-                break
-            eta *= 0.5
-        return eta
+                          eta: float) -> float:
+        return trust_region_step(self.params, direction, eta, self.cfg.algo.max_kl,
+                                 lambda: self.step_kl(step, before))
 
     def line_search(self, direction: list[torch.Tensor], grads: list[torch.Tensor], J: float,
                     c1: float = 1e-4, max_halvings: int = 30) -> tuple[float, float]:
@@ -327,6 +313,31 @@ class ActorCriticTrainer(Trainer):
         if path:
             metrics["figure"] = path
         return metrics
+
+
+def mean_step_kl(policy, succ: Successors, mu: torch.Tensor, before: torch.Tensor) -> float:
+    """The μ-averaged KL(Π_old ‖ Π_new) over the sources of ``succ`` (``before``: old log Π),
+    pooled over ``torchrun`` workers."""
+    with torch.no_grad():
+        after = policy.log_prob(succ)
+    weights = mu / mu.sum()
+    return distributed.all_reduce_mean_scalar(float(weights @ succ.expect(torch.exp(before), before - after)))
+
+
+def trust_region_step(params: list[torch.Tensor], direction: list[torch.Tensor], eta: float,
+                      max_kl: float | None, step_kl, max_halvings: int = 20) -> float:
+    """θ ← θ − η d, halving η until ``step_kl()`` (the mean KL of the step) is at most
+    ``max_kl`` (a TRPO-style trust region: one bad critic fit cannot throw the policy far).
+    Returns the step size taken."""
+    start = [p.detach().clone() for p in params]
+    for _ in range(max_halvings):
+        with torch.no_grad():
+            for p, p0, d in zip(params, start, direction):
+                p.copy_(p0 - eta * d)
+        if max_kl is None or step_kl() <= max_kl:
+            break
+        eta *= 0.5
+    return eta
 
 
 def monte_carlo_objective(problem, traj: Trajectories, log_pi: torch.Tensor, formulation: str,

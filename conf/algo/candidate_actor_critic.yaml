@@ -1,0 +1,3 @@
+defaults:
+  - /schema/algo@_here_: candidate_actor_critic
+  - _self_

@@ -1,0 +1,90 @@
+"""On-policy rollouts of a tilted policy on a continuous LMDP, by candidates (MATH.md §7).
+
+Per step, for all B live rollouts at once: M candidate successors of each state through one
+batched MuJoCo step (:meth:`~nmdp_torch.problems.pendulum_lmdp.PendulumLMDP.candidates`),
+weights softmax(log P0-weight − f_θ(x')), the next state drawn from them, and the step's
+KL(Π‖P0) estimated from the same weights. The candidates are kept: the Theorem 8 gradient
+later reads them as each visited state's successor set, exactly as a tabular problem's
+enumerated Next(x).
+
+A rollout is a function of (policy, problem, generator): pass
+``seeding.generator(seed, "rollout", rank, iteration)`` and the same trajectories come back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..problems.successors import Successors
+from .tabular import Trajectories
+
+
+@dataclass
+class CandidateTrajectories(Trajectories):
+    """``states`` (B, L+1, 2); per step t < L: the state cost, KL estimate and first-exit flag;
+    ``succ`` the candidates of every *active* (b, t), sources ordered as ``active.nonzero()``."""
+
+    q: torch.Tensor | None = None               # (B, L) q(x_t)
+    kl: torch.Tensor | None = None              # (B, L) KL(Π(·|x_t) ‖ P0(·|x_t)) from the candidates
+    terminal_next: torch.Tensor | None = None   # (B, L) x_{t+1} ∈ 𝒯 (first exit)
+    succ: Successors | None = None
+
+    @property
+    def cost(self) -> torch.Tensor:
+        """Expected per-step cost q(x_t) + KL at every step (B, L) (0 after an exit)."""
+        return (self.q + self.kl) * self.active
+
+    def source_weights(self, formulation: str, gamma: float | None) -> torch.Tensor:
+        """μ weight of each source of ``succ`` (Monte-Carlo visitation, see ``visit_weights``)."""
+        return self.visit_weights(formulation, gamma)[self.active]
+
+
+def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formulation: str,
+                                  scheme: str, M: int, generator: torch.Generator | None = None, *,
+                                  burn_in: int = 0, start: torch.Tensor | None = None,
+                                  keep_candidates: bool = True) -> CandidateTrajectories:
+    """``num`` rollouts of at most ``horizon`` steps from the problem's start (or ``start``).
+
+    First exit stops a run on entering 𝒯 (and the batch once all have); IHD and IH run the
+    full horizon. ``keep_candidates=False`` drops the candidate sets (evaluation).
+    """
+    fe = formulation == "fe"
+    x = problem.initial_states(num) if start is None else start.clone()
+    live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
+    states, active, qs, kls, exits, nexts, bases = [x], [], [], [], [], [], []
+    with torch.no_grad():
+        for _ in range(horizon):
+            if fe and not bool(live.any()):
+                break
+            succ = problem.candidates(x, scheme, M, generator)
+            log_pi = policy.log_prob(succ)
+            kls.append(succ.expect(torch.exp(log_pi), log_pi - succ.log_base))
+            qs.append(problem.q(x))
+            nxt = succ.next[succ.sample(log_pi, generator)]
+            if keep_candidates:
+                nexts.append(succ.next.reshape(num, M, 2))
+                bases.append(succ.log_base.reshape(num, M))
+            hit = problem.is_terminal(nxt) & live if fe else torch.zeros(num, dtype=torch.bool)
+            if fe:
+                nxt = torch.where(live[:, None], nxt, x)
+            active.append(live)
+            exits.append(hit)
+            states.append(nxt)
+            x = nxt
+            if fe:
+                live = live & ~hit
+    stack = lambda xs, dtype=torch.float64: (torch.stack(xs, 1) if xs else torch.zeros(num, 0, dtype=dtype))
+    act = stack(active, torch.bool)
+    succ = None
+    if keep_candidates and nexts:
+        mask = act                                             # (B, L): sources in active.nonzero() order
+        nxt = torch.stack(nexts, 1)[mask]                      # (S, M, 2)
+        S = nxt.shape[0]
+        succ = Successors(seg=torch.arange(S).repeat_interleave(M), log_base=torch.stack(bases, 1)[mask].reshape(-1),
+                          next=nxt.reshape(S * M, 2), num_sources=S,
+                          source=torch.stack(states[:-1], 1)[mask])
+    return CandidateTrajectories(torch.stack(states, 1), act, burn_in=burn_in,
+                                 exited=~live if fe else None, q=stack(qs), kl=stack(kls),
+                                 terminal_next=stack(exits, torch.bool), succ=succ)

@@ -1,0 +1,288 @@
+"""Theorem 8 actor-critic on a continuous LMDP, with the tilt realised by candidates
+(``problem=pendulum_lmdp``; MATH.md §5–7, docs/pendulum_lmdp.md).
+
+One iteration, read top to bottom in :meth:`CandidateActorCriticTrainer.train_step`:
+
+1. B on-policy rollouts: per step M candidate successors of every state from P0 (one
+   batched MuJoCo step), weights softmax(−f_θ), the next state drawn from them;
+2. the critic (neural TD(λ), or LSTD(λ) on RBF features) fitted to the step costs
+   q(x) + KL, the KL estimated from the same candidate weights;
+3. Theorem 8's gradient −Σ_x μ(x) Cov_Π[∇f, ḡv − f] with the covariance taken over each
+   visited state's candidates — the *same* estimator function as on tabular problems;
+4. a natural-gradient step (conjugate gradients with Fisher-vector products on a subsample
+   of the visited states) inside a KL trust region, or Adam.
+
+The objective J of the final policy is estimated by Monte Carlo on the real MuJoCo dynamics
+(:func:`monte_carlo_objective`) and compared with the exact optimum of the discretised
+problem (:mod:`nmdp_torch.exact.pendulum_lmdp`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import torch
+
+from .. import distributed
+from ..config import value
+from ..critics import CriticBatch, build_continuous_critic
+from ..errors import ConfigError
+from ..exact import pendulum_lmdp as ground_truth
+from ..gradients.infinite_horizon import theorem8_gradient
+from ..gradients.natural import natural_direction
+from ..policies import build_continuous_policy
+from ..problems.pendulum_lmdp import PendulumLMDP
+from ..problems.successors import Successors
+from ..rollouts.candidates import CandidateTrajectories, sample_candidate_trajectories
+from ..seeding import generator
+from .actor_critic import mean_step_kl, trust_region_step
+from .base import Trainer
+
+
+class CandidateActorCriticTrainer(Trainer):
+    problems = ("pendulum_lmdp",)
+    formulations = ("fe", "ihd", "ih")
+    progress_keys = ("objective", "relative_gap", "kl_per_step", "critic_td_loss")
+
+    def __init__(self, cfg, run_dir):
+        super().__init__(cfg, run_dir)
+        self.formulation = value(cfg.formulation.name)
+        self.gamma = float(cfg.formulation.gamma) if self.formulation == "ihd" else None
+        self.gbar = self.gamma if self.formulation == "ihd" else 1.0
+        self.problem = PendulumLMDP.from_config(cfg.problem)
+        a = cfg.algo
+        self.scheme, self.M = value(a.candidate_scheme), int(a.candidates)
+        self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
+        self.reference = ground_truth.reference(self.problem, self.formulation, self.gamma)
+        torch.manual_seed(cfg.seed)                               # network initialisations
+        self.policy = build_continuous_policy(cfg.policy, self.problem)
+        self.params = list(self.policy.parameters())
+        self.critic = build_continuous_critic(cfg.critic, self.problem, self.formulation, self.gamma, cfg.seed)
+        self.optimizer_name = value(a.optimizer)
+        if self.optimizer_name not in ("natural", "adam"):
+            raise ConfigError(f"algo.optimizer={self.optimizer_name} is not available on problem=pendulum_lmdp "
+                              f"(natural or adam)")
+        self.optimizer = torch.optim.Adam(self.params, lr=a.lr) if self.optimizer_name == "adam" else None
+        self.last_step_kl = math.inf
+        self.env_steps = 0
+
+    @property
+    def optimum(self) -> float:
+        return float(self.reference["optimum_discretised"])
+
+    # ------------------------------------------------------------------ one iteration
+    def train_step(self, iteration: int) -> dict[str, float]:
+        a, f = self.cfg.algo, self.formulation
+        t0 = time.perf_counter()
+        traj = sample_candidate_trajectories(
+            self.problem, self.policy, a.num_trajectories, a.horizon, f, self.scheme, self.M,
+            generator(self.cfg.seed, "rollout", self.rank, iteration), burn_in=a.burn_in if f == "ih" else 0)
+        rollout_s = time.perf_counter() - t0
+        self.samples += traj.num_transitions
+        self.env_steps += traj.num_transitions * self.M
+        info = {"steps_per_second": traj.num_transitions * self.M / max(rollout_s, 1e-9)}
+        reuse = self.last_step_kl <= float(self.cfg.critic.get("memory_max_kl", math.inf))
+        info.update(self.critic.fit(self.critic_batch(traj), reuse=reuse))
+
+        succ, mu = traj.succ, traj.source_weights(f, self.gamma)
+        v_next = self.candidate_values(succ)
+        grads = theorem8_gradient(self.policy, succ, mu, v_next, self.gbar, self.params)
+        distributed.all_reduce_mean(grads)
+        info["grad_norm"] = math.sqrt(sum(float((g * g).sum()) for g in grads))
+
+        sub, mu_sub = self.fisher_subsample(succ, mu, iteration)
+        with torch.no_grad():
+            before = self.policy.log_prob(sub)
+        if self.optimizer_name == "natural":
+            direction, cg_iters = natural_direction(self.policy, sub, mu_sub, grads, max_iter=a.cg_iterations,
+                                                    damping=a.cg_damping)
+            info["cg_iterations"] = float(cg_iters)
+            info["max_kl"] = max_kl = self.trust_region(iteration)
+            info["step_size"] = trust_region_step(self.params, direction, float(a.lr), max_kl,
+                                                  lambda: mean_step_kl(self.policy, sub, mu_sub, before))
+        else:
+            for p, g in zip(self.params, grads):
+                p.grad = g
+            self.optimizer.step()
+        self.last_step_kl = info["step_kl"] = mean_step_kl(self.policy, sub, mu_sub, before)
+        info.update(self.batch_scalars(traj))
+        return info
+
+    def trust_region(self, iteration: int) -> float | None:
+        """The step's KL bound: ``max_kl`` shrinking to ``max_kl_final`` along a cosine."""
+        a = self.cfg.algo
+        if a.max_kl is None or a.max_kl_final is None:
+            return a.max_kl
+        frac = iteration / max(1, self.total_iterations - 1)
+        return float(a.max_kl_final + 0.5 * (a.max_kl - a.max_kl_final) * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+    def critic_batch(self, traj: CandidateTrajectories) -> CriticBatch:
+        """Step costs q(x_t) + KL(x_t): the candidates' expected KL, not the sampled log-ratio
+        (same mean, less variance; MATH.md §6). First exit: the terminal value is 0."""
+        L = traj.active.shape[1]
+        stationary = (torch.arange(L) >= traj.burn_in).expand_as(traj.active)
+        term = traj.terminal_next & traj.active if self.formulation == "fe" else torch.zeros_like(traj.active)
+        return CriticBatch(traj.states, traj.active, traj.cost, term, torch.zeros_like(traj.cost), stationary)
+
+    def candidate_values(self, succ: Successors) -> torch.Tensor:
+        """v(x') at every candidate, with the terminal value 0 on first-exit arrivals."""
+        v = self.critic.values(succ.next)
+        if self.formulation == "fe":
+            v = torch.where(self.problem.is_terminal(succ.next), torch.zeros_like(v), v)
+        return v
+
+    def fisher_subsample(self, succ: Successors, mu: torch.Tensor, iteration: int):
+        """At most ``algo.fisher_sources`` visited states (uniformly, weights kept) for the
+        Fisher-vector products and the trust region: their cost grows with the batch."""
+        k = int(self.cfg.algo.fisher_sources)
+        S = succ.num_sources
+        if S <= k:
+            return succ, mu
+        idx = torch.randperm(S, generator=generator(self.cfg.seed, "fisher", self.rank, iteration))[:k]
+        return take_sources(succ, idx, self.M), mu[idx] * (S / k)
+
+    def batch_scalars(self, traj: CandidateTrajectories) -> dict[str, float]:
+        """The rollouts' own estimate of J (truncated at the horizon), KL and cost per step."""
+        J, _ = batch_objective(traj, self.formulation, self.gamma)
+        act = traj.active
+        out = {"objective": distributed.all_reduce_mean_scalar(J),
+               "kl_per_step": distributed.all_reduce_mean_scalar(float(traj.kl[act].mean())),
+               "state_cost_per_step": distributed.all_reduce_mean_scalar(float(traj.q[act].mean()))}
+        out["relative_gap"] = (out["objective"] - self.optimum) / abs(self.optimum)
+        if self.formulation == "fe":
+            out["exit_fraction"] = distributed.all_reduce_mean_scalar(float(traj.exited.double().mean()))
+        return out
+
+    # ------------------------------------------------------------------ results
+    def evaluate_objective(self, num: int, seed: int) -> dict[str, float]:
+        """Monte Carlo J of the final policy on MuJoCo (see :func:`monte_carlo_objective`)."""
+        a = self.cfg.algo
+        return monte_carlo_objective(self.problem, self.policy, self.formulation, self.gamma, num,
+                                     int(a.eval_candidates), int(a.eval_kl_nodes),
+                                     generator(seed, "eval", self.rank), burn_in=int(a.eval_burn_in))
+
+    def final_metrics(self) -> dict[str, Any]:
+        mc = self.evaluate_objective(int(self.cfg.algo.eval_rollouts), self.cfg.seed)
+        return {"objective": mc["objective"], "objective_stderr": mc["stderr"],
+                "optimum_discretised": self.optimum,
+                "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
+                "env_steps": self.env_steps * self.world_size, "formulation": self.formulation,
+                "problem": self.problem.name, "candidate_scheme": self.scheme, "candidates": self.M,
+                "reference_grid": self.reference.get("grid"),
+                "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
+
+    # ------------------------------------------------------------------ checkpoints
+    def parameters(self) -> list[torch.Tensor]:
+        return self.params
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
+                "optimizer": self.optimizer.state_dict() if self.optimizer else {},
+                "last_step_kl": self.last_step_kl, "env_steps": self.env_steps}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.last_step_kl, self.env_steps = float(state["last_step_kl"]), int(state["env_steps"])
+        if self.optimizer:
+            self.optimizer.load_state_dict(state["optimizer"])
+
+    # ------------------------------------------------------------------ evaluate.py
+    def evaluate(self, eval_cfg, out_dir: str) -> dict[str, Any]:
+        from ..problems.pendulum_lmdp_viz import animate, plot_evaluation
+        mc = self.evaluate_objective(int(eval_cfg.num_rollouts), int(eval_cfg.seed))
+        metrics = {"objective": mc["objective"], "objective_stderr": mc["stderr"],
+                   "optimum_discretised": self.optimum,
+                   "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
+                   "formulation": self.formulation, **{k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
+        grid = ground_truth.solve_on_grid(self.problem, self.formulation, self.gamma,
+                                          *ground_truth.PLOT_GRID)
+        show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
+                                             self.formulation, "random", int(self.cfg.algo.eval_candidates),
+                                             generator(int(eval_cfg.seed), "plot"), keep_candidates=False)
+        metrics["figure"] = plot_evaluation(self.problem, self.policy, self.critic, grid, show,
+                                            self.formulation, os.path.join(out_dir, "evaluation.png"))
+        if eval_cfg.get("animate", True):
+            gif = os.path.join(out_dir, "pendulum_lmdp.gif")
+            ok, note = animate(self.problem, show.states[0, :, 0], gif)
+            metrics["animation"] = gif if ok else None
+            metrics["animation_note"] = note
+            if not ok:
+                print(f"animation skipped: {note}", file=sys.stderr)
+        return metrics
+
+    def plot_horizon(self) -> int:
+        return 200 if self.formulation == "fe" else 300
+
+
+# ---------------------------------------------------------------------- helpers
+def take_sources(succ: Successors, idx: torch.Tensor, M: int) -> Successors:
+    """The candidate sets of sources ``idx`` (each source owns M contiguous candidates)."""
+    k = idx.numel()
+    nxt = succ.next.reshape(succ.num_sources, M, -1)[idx].reshape(k * M, -1)
+    return Successors(seg=torch.arange(k).repeat_interleave(M),
+                      log_base=succ.log_base.reshape(succ.num_sources, M)[idx].reshape(-1),
+                      next=nxt, num_sources=k,
+                      source=None if succ.source is None else succ.source[idx])
+
+
+def per_run_costs(traj: CandidateTrajectories, formulation: str, gamma: float | None) -> torch.Tensor:
+    """Each rollout's realised objective: Σ γ^t c_t (IHD), Σ c_t (FE, terminal cost 0), or the
+    post-burn-in average cost (IH); c_t = q(x_t) + KL(x_t)."""
+    c = traj.cost
+    L = c.shape[1]
+    if formulation == "ihd":
+        return (c * gamma ** torch.arange(L, dtype=torch.float64)).sum(1)
+    if formulation == "fe":
+        return c.sum(1)
+    keep = torch.arange(L) >= traj.burn_in
+    return (c * keep).sum(1) / max(1, L - traj.burn_in)
+
+
+def batch_objective(traj: CandidateTrajectories, formulation: str, gamma: float | None) -> tuple[float, float]:
+    runs = per_run_costs(traj, formulation, gamma)
+    return float(runs.mean()), float(runs.std() / math.sqrt(max(1, runs.numel())))
+
+
+def evaluation_horizon(formulation: str, gamma: float | None, burn_in: int) -> int:
+    """IHD: until γ^t < 1e-3 (the truncated tail is below 0.1 % of J); FE: 2000 steps
+    (exits are counted and reported); IH: burn-in plus 1000 steps."""
+    if formulation == "ihd":
+        return int(math.ceil(math.log(1e-3) / math.log(gamma)))
+    return 2000 if formulation == "fe" else burn_in + 1000
+
+
+def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma: float | None, num: int,
+                          candidates: int, kl_nodes: int, gen: torch.Generator, *,
+                          burn_in: int = 200) -> dict[str, float]:
+    """J of the continuous tilted policy Π_θ ∝ P0 exp(−f_θ) on the real MuJoCo dynamics.
+
+    ``num`` rollouts; each next state drawn from ``candidates`` random P0 candidates
+    (sampling–importance–resampling, bias O(1/candidates)); the step's KL(Π_θ‖P0) computed by
+    ``kl_nodes``-point Gauss–Hermite quadrature over the noise (deterministic, accurate).
+    Returns the estimate, its standard error over rollouts, and (FE) the exit fraction.
+    """
+    horizon = evaluation_horizon(formulation, gamma, burn_in)
+    traj = sample_candidate_trajectories(problem, policy, num, horizon, formulation, "random", candidates,
+                                         gen, burn_in=burn_in if formulation == "ih" else 0,
+                                         keep_candidates=False)
+    # the KL of the visited states by quadrature (replacing the SIR weights' estimate)
+    x = traj.states[:, :-1][traj.active]
+    kl = torch.zeros_like(traj.kl)
+    with torch.no_grad():
+        for chunk in torch.split(torch.arange(x.shape[0]), 65536):
+            succ = problem.candidates(x[chunk], "gauss_hermite", kl_nodes)
+            log_pi = policy.log_prob(succ)
+            kl_chunk = succ.expect(torch.exp(log_pi), log_pi - succ.log_base)
+            kl.view(-1)[traj.active.reshape(-1).nonzero().squeeze(-1)[chunk]] = kl_chunk
+    traj.kl = kl
+    J, se = batch_objective(traj, formulation, gamma)
+    out = {"objective": J, "stderr": se, "eval_rollouts": num, "eval_horizon": horizon,
+           "eval_candidates": candidates, "eval_kl_nodes": kl_nodes}
+    if formulation == "fe":
+        out["exit_fraction"] = float(traj.exited.double().mean())
+    return out
