@@ -269,3 +269,5 @@ def test_bad_candidate_settings_fail_with_one_line(cli, tmp_path):
     assert r.returncode != 0 and "Invalid value 'sobol'" in r.stderr
     r = cli("train.py", *TINY, "problem.sigma0=-1")
     assert r.returncode != 0 and "problem.sigma0" in r.stderr.strip().splitlines()[-1]
+    r = cli("train.py", *TINY, "problem.alpha0=3.14159")
+    assert r.returncode != 0 and "first-exit target" in r.stderr.strip().splitlines()[-1]

@@ -63,7 +63,7 @@ def refine(problem: PendulumLMDP, formulation: str, gamma: float | None, d_omega
     for d in d_omegas:
         g = solve_on_grid(problem, formulation, gamma, d)
         J = float(g.solution.objective)
-        change = None if previous is None else abs(J - previous) / abs(J)
+        change = None if previous is None else abs(J - previous) / max(abs(J), 1e-12)
         rows.append({"d_omega": g.d_omega, "grid": list(g.problem.grid_shape), "states": g.problem.n,
                      "nnz": g.problem.nnz, "optimum": J, "relative_change": change,
                      "residual": g.solution.residual, "sweeps": g.solution.iterations, "seconds": g.seconds})

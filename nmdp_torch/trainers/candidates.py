@@ -57,6 +57,9 @@ class CandidateActorCriticTrainer(Trainer):
         a = cfg.algo
         self.scheme, self.M = value(a.candidate_scheme), int(a.candidates)
         self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
+        if self.formulation == "fe" and bool(self.problem.is_terminal(self.problem.start)):
+            raise ConfigError("the start state (problem.alpha0, problem.omega0) is already in the first-exit "
+                              "target (problem.terminal_angle, problem.terminal_speed): nothing to learn")
         self.reference = ground_truth.reference(self.problem, self.formulation, self.gamma)
         torch.manual_seed(cfg.seed)                               # network initialisations
         self.policy = build_continuous_policy(cfg.policy, self.problem)
