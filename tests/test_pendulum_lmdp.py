@@ -98,6 +98,9 @@ def test_candidates_are_one_mujoco_step_of_the_passive_dynamics(pend):
         assert torch.allclose(succ.next[:, 1], w, atol=1e-10)
         assert torch.allclose(torch.remainder(succ.next[:, 0] - a + math.pi, 2 * math.pi) - math.pi,
                               torch.zeros_like(a), atol=1e-10)
+    sub = succ.take(torch.tensor([2, 0]))                      # a subset of sources, renumbered
+    assert torch.equal(sub.next, torch.cat([succ.next[14:21], succ.next[0:7]])) and sub.num_sources == 2
+    assert torch.equal(sub.seg, torch.arange(2).repeat_interleave(7)) and torch.equal(sub.source, x[[2, 0]])
     nodes, log_w = gauss_hermite(7)
     assert torch.allclose(eps.view(3, 7)[0] / pend.noise_std, nodes, atol=1e-8)
     assert float(torch.exp(log_w) @ nodes ** 2) == pytest.approx(1.0, rel=1e-12)    # N(0, 1) variance
@@ -152,8 +155,6 @@ def test_sampled_candidate_gradient_is_the_exact_theorem8_gradient_in_mean(pend,
         log_pi = policy.log_prob(tab.successors())
     ev = evaluate_policy(tab, log_pi, formulation, gamma)
     vis = exact_visitation(tab, ev, formulation)
-    exact = torch.cat([g.reshape(-1) for g in tabular_gradient("theorem8", policy, tab, vis, ev.v, formulation,
-                                                               gamma, params)])
     # the states that carry 99 % of μ (keeps the sample small); the exact gradient restricted to them
     order = torch.argsort(vis.weights, descending=True)
     keep = order[: int((torch.cumsum(vis.weights[order], 0) < 0.99 * vis.weights.sum()).sum()) + 1]

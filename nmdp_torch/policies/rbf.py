@@ -91,7 +91,8 @@ class RBFBasis(nn.Module):
 
     def __init__(self, n_alpha: int = 10, n_omega: int = 10, omega_max: float = 8.0, width: float = 1.0):
         if n_alpha < 1 or n_omega < 2 or not omega_max > 0 or not width > 0:
-            raise ConfigError("an RBF grid needs n_alpha >= 1, n_omega >= 2, omega_max > 0, width > 0")
+            raise ConfigError("an RBF grid (policy=rbf, critic.features=rbf) needs n_alpha >= 1, n_omega >= 2, "
+                              "omega_max > 0, width > 0")
         super().__init__()
         self.n_alpha, self.n_omega = int(n_alpha), int(n_omega)
         a = -math.pi + 2 * math.pi * torch.arange(n_alpha, dtype=torch.float64) / n_alpha
@@ -134,11 +135,10 @@ class RBFPolicy(PendulumPolicy):
 
     def __init__(self, u_max: float, horizon: int, n_alpha: int = 10, n_omega: int = 10,
                  omega_max: float = 8.0, width: float = 1.0, time_varying: bool = False):
-        if n_alpha < 1 or n_omega < 2 or not omega_max > 0 or not width > 0:
-            raise ConfigError("policy=rbf needs n_alpha >= 1, n_omega >= 2, omega_max > 0, width > 0")
+        rbf = RBFBasis(n_alpha, n_omega, omega_max, width)      # validates the grid
         blocks = horizon if time_varying else 1
         super().__init__(blocks * n_alpha * n_omega, u_max, horizon)
-        self.rbf = RBFBasis(n_alpha, n_omega, omega_max, width)
+        self.rbf = rbf
         self.num_centres = self.rbf.size
         self.time_varying = bool(time_varying)
         self.n_alpha, self.n_omega = int(n_alpha), int(n_omega)

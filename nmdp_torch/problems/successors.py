@@ -85,3 +85,16 @@ class Successors:
     def sample(self, log_probs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Index (into the flat candidate arrays) of one draw per source."""
         return segment_sample(log_probs, self.seg, self.num_sources, generator)
+
+    def take(self, sources: torch.Tensor) -> "Successors":
+        """The candidate sets of the given sources only (renumbered 0..k−1), for sets whose
+        sources all own the same number of contiguous candidates (drawn candidates)."""
+        M = len(self) // self.num_sources
+        if M * self.num_sources != len(self):
+            raise ValueError("take() needs the same number of candidates per source")
+        k = sources.numel()
+        idx = (sources[:, None] * M + torch.arange(M)).reshape(-1)
+        return Successors(seg=torch.arange(k).repeat_interleave(M), log_base=self.log_base[idx],
+                          next=self.next[idx], num_sources=k,
+                          edge=None if self.edge is None else self.edge[idx],
+                          source=None if self.source is None else self.source[sources])

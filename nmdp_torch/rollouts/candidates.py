@@ -44,11 +44,13 @@ class CandidateTrajectories(Trajectories):
 def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formulation: str,
                                   scheme: str, M: int, generator: torch.Generator | None = None, *,
                                   burn_in: int = 0, start: torch.Tensor | None = None,
-                                  keep_candidates: bool = True) -> CandidateTrajectories:
+                                  keep_candidates: bool = True, kl_nodes: int | None = None) -> CandidateTrajectories:
     """``num`` rollouts of at most ``horizon`` steps from the problem's start (or ``start``).
 
     First exit stops a run on entering 𝒯 (and the batch once all have); IHD and IH run the
-    full horizon. ``keep_candidates=False`` drops the candidate sets (evaluation).
+    full horizon. ``keep_candidates=False`` drops the candidate sets (evaluation);
+    ``kl_nodes`` takes each step's KL from that many Gauss–Hermite nodes instead of from the
+    sampling candidates (evaluation: an accurate KL whatever the sampling scheme).
     """
     fe = formulation == "fe"
     x = problem.initial_states(num) if start is None else start.clone()
@@ -60,7 +62,8 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
                 break
             succ = problem.candidates(x, scheme, M, generator)
             log_pi = policy.log_prob(succ)
-            kls.append(succ.expect(torch.exp(log_pi), log_pi - succ.log_base))
+            kls.append(policy.kl(problem.candidates(x, "gauss_hermite", kl_nodes)) if kl_nodes
+                       else succ.expect(torch.exp(log_pi), log_pi - succ.log_base))
             qs.append(problem.q(x))
             nxt = succ.next[succ.sample(log_pi, generator)]
             if keep_candidates:

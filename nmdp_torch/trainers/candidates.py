@@ -146,7 +146,7 @@ class CandidateActorCriticTrainer(Trainer):
         if S <= k:
             return succ, mu
         idx = torch.randperm(S, generator=generator(self.cfg.seed, "fisher", self.rank, iteration))[:k]
-        return take_sources(succ, idx, self.M), mu[idx] * (S / k)
+        return succ.take(idx), mu[idx] * (S / k)
 
     def batch_scalars(self, traj: CandidateTrajectories) -> dict[str, float]:
         """The rollouts' own estimate of J (truncated at the horizon), KL and cost per step."""
@@ -223,16 +223,6 @@ class CandidateActorCriticTrainer(Trainer):
 
 
 # ---------------------------------------------------------------------- helpers
-def take_sources(succ: Successors, idx: torch.Tensor, M: int) -> Successors:
-    """The candidate sets of sources ``idx`` (each source owns M contiguous candidates)."""
-    k = idx.numel()
-    nxt = succ.next.reshape(succ.num_sources, M, -1)[idx].reshape(k * M, -1)
-    return Successors(seg=torch.arange(k).repeat_interleave(M),
-                      log_base=succ.log_base.reshape(succ.num_sources, M)[idx].reshape(-1),
-                      next=nxt, num_sources=k,
-                      source=None if succ.source is None else succ.source[idx])
-
-
 def per_run_costs(traj: CandidateTrajectories, formulation: str, gamma: float | None) -> torch.Tensor:
     """Each rollout's realised objective: Σ γ^t c_t (IHD), Σ c_t (FE, terminal cost 0), or the
     post-burn-in average cost (IH); c_t = q(x_t) + KL(x_t)."""
@@ -272,17 +262,7 @@ def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma
     horizon = evaluation_horizon(formulation, gamma, burn_in)
     traj = sample_candidate_trajectories(problem, policy, num, horizon, formulation, "random", candidates,
                                          gen, burn_in=burn_in if formulation == "ih" else 0,
-                                         keep_candidates=False)
-    # the KL of the visited states by quadrature (replacing the SIR weights' estimate)
-    x = traj.states[:, :-1][traj.active]
-    kl = torch.zeros_like(traj.kl)
-    with torch.no_grad():
-        for chunk in torch.split(torch.arange(x.shape[0]), 65536):
-            succ = problem.candidates(x[chunk], "gauss_hermite", kl_nodes)
-            log_pi = policy.log_prob(succ)
-            kl_chunk = succ.expect(torch.exp(log_pi), log_pi - succ.log_base)
-            kl.view(-1)[traj.active.reshape(-1).nonzero().squeeze(-1)[chunk]] = kl_chunk
-    traj.kl = kl
+                                         keep_candidates=False, kl_nodes=kl_nodes)
     J, se = batch_objective(traj, formulation, gamma)
     out = {"objective": J, "stderr": se, "eval_rollouts": num, "eval_horizon": horizon,
            "eval_candidates": candidates, "eval_kl_nodes": kl_nodes}
