@@ -13,7 +13,8 @@ own objective estimate per iteration and, at the end, the Monte Carlo J of the f
 MuJoCo (``metrics.json``), with the refined discretised optimum J* drawn as the limit.
 
 Throughput, in one run: transitions per second of the candidate step (B states × M
-candidates through one batched MuJoCo step, f_θ on all of them, softmax, one draw per state)
+candidates through one batched MuJoCo step, f_θ on all of them, softmax, one draw per state;
+``cells`` adds the redraw inside the chosen cell, one more MuJoCo step of the B states)
 against raw batched MuJoCo stepping of the same B·M states with fixed torques (the ratio is
 what the policy-in-the-loop costs). Prints tables, writes benchmarks/results/pendulum_lmdp.json
 and pendulum_lmdp.png.
@@ -100,7 +101,8 @@ def throughput(B: int, M: int, repeats: int) -> dict:
                 for _ in range(steps):
                     succ = problem.candidates(y, scheme, M, gen)
                     lp = policy.log_prob(succ)
-                    y = succ.next[succ.sample(lp, gen)]
+                    pick = succ.sample(lp, gen)
+                    y = problem.redraw_in_cells(y, pick % M, M, gen) if scheme == "cells" else succ.next[pick]
         return run
 
     def best(fn):
@@ -114,10 +116,13 @@ def throughput(B: int, M: int, repeats: int) -> dict:
     r_raw = best(raw)
     r_rand = best(candidate_step("random"))
     r_gh = best(candidate_step("gauss_hermite"))
+    r_cells = best(candidate_step("cells"))
     sps = lambda t: steps * n / t
     return {"B": B, "M": M, "raw_mujoco_steps_per_s": sps(r_raw[0]),
             "candidate_random_steps_per_s": sps(r_rand[0]), "candidate_gh_steps_per_s": sps(r_gh[0]),
-            "ratio_random": r_raw[0] / r_rand[0], "ratio_gauss_hermite": r_raw[0] / r_gh[0]}
+            "candidate_cells_steps_per_s": sps(r_cells[0]),
+            "ratio_random": r_raw[0] / r_rand[0], "ratio_gauss_hermite": r_raw[0] / r_gh[0],
+            "ratio_cells": r_raw[0] / r_cells[0]}
 
 
 def plot(runs: list[dict], path: str) -> None:
@@ -169,7 +174,7 @@ def main() -> None:
             print(table(tput, list(tput[0])))
         print(table(runs, RUN_COLUMNS))
         plot(runs, os.path.join(RESULTS, "pendulum_lmdp.png"))
-        print("wrote", write_results("pendulum_lmdp", {"throughput": tput, "runs": runs, "overrides": parts[0].get("overrides")}))
+        print("wrote", write_results("pendulum_lmdp", {"throughput": tput, "runs": runs, "overrides": next((p.get("overrides") for p in parts if p["runs"]), [])}))
         return
     torch.set_num_threads(1)
     if args.quick:

@@ -132,6 +132,10 @@ def test_candidate_kl_converges_to_the_exact_kl(pend):
     gh = [float((policy.kl(pend.candidates(x, "gauss_hermite", M)).detach() - exact).abs().max() / exact.mean())
           for M in (8, 16, 32)]
     assert gh[-1] < 1e-6 and gh[-1] < gh[0], gh
+    # cells: a midpoint rule, second order in the cell width
+    cells = [float((policy.kl(pend.candidates(x, "cells", M)).detach() - exact).abs().max() / exact.mean())
+             for M in (64, 128, 256)]
+    assert cells[-1] < 1e-3 and 3 < cells[0] / cells[1] < 5 and 3 < cells[1] / cells[2] < 5, cells
 
 
 # ---------------------------------------------------------------------- Theorem 8 on candidates
@@ -195,6 +199,9 @@ def test_gauss_hermite_gradient_is_deterministic_and_close_to_the_random_mean(pe
     gh = grad("gauss_hermite", 24)
     assert torch.equal(gh, grad("gauss_hermite", 24))                     # deterministic
     assert float((gh - fine).norm() / fine.norm()) < 1e-6
+    cells = grad("cells", 256)
+    assert torch.equal(cells, grad("cells", 256))
+    assert float((cells - fine).norm() / fine.norm()) < 1e-3
     draws = torch.stack([grad("random", 64) for _ in range(60)])
     mean = draws.mean(0)
     assert float((mean - fine).norm() / fine.norm()) < 0.05
@@ -268,7 +275,52 @@ def test_bad_candidate_settings_fail_with_one_line(cli, tmp_path):
     assert "algo.candidates" in r.stderr
     r = cli("train.py", *TINY, "algo.candidate_scheme=sobol")
     assert r.returncode != 0 and "Invalid value 'sobol'" in r.stderr
+    r = cli("train.py", *TINY, "algo.eval_scheme=sir")
+    assert r.returncode != 0 and "Invalid value 'sir'" in r.stderr
+    r = cli("train.py", *TINY, "algo.eval_candidates=1")
+    assert r.returncode != 0 and "algo.eval_candidates" in r.stderr.strip().splitlines()[-1]
+    r = cli("train.py", *TINY, "algo.candidate_scheme=cells", "algo.candidates=1")
+    assert r.returncode != 0 and "cells" in r.stderr.strip().splitlines()[-1]
     r = cli("train.py", *TINY, "problem.sigma0=-1")
     assert r.returncode != 0 and "problem.sigma0" in r.stderr.strip().splitlines()[-1]
     r = cli("train.py", *TINY, "problem.alpha0=3.14159")
     assert r.returncode != 0 and "first-exit target" in r.stderr.strip().splitlines()[-1]
+
+
+class _LinearOmegaTilt(torch.nn.Module):
+    """f(x') = β ω': the exact tilt of P0 is again Gaussian in ω', mean shifted by −β s²."""
+
+    def __init__(self, beta):
+        super().__init__()
+        self.beta = beta
+
+    def forward(self, states):
+        return self.beta * states[..., 1]
+
+
+@pytest.mark.parametrize("M", [32, 128])
+def test_cells_scheme_samples_the_exact_tilt_and_charges_its_kl(pend, M):
+    """The ``cells`` evaluation draws next states from P0·exp(−f) itself (noise redrawn in the
+    chosen cell) and charges that policy's KL: with f = β ω' both are known in closed form."""
+    beta, n = 3.0, 10000
+    policy = TiltedPolicy(_LinearOmegaTilt(beta))
+    x = torch.tensor([[1.0, 0.5]], dtype=torch.float64)
+    s = pend.velocity_std
+    mean0 = float(pend.step(x, torch.zeros(1))[0, 1])                   # ω' under zero noise
+    traj = sample_candidate_trajectories(pend, policy, n, 1, "ihd", "cells", M, torch.Generator().manual_seed(0),
+                                         start=x.expand(n, 2), keep_candidates=False)
+    w = traj.states[:, 1, 1]
+    assert abs(float(w.mean()) - (mean0 - beta * s * s)) < 4 * s / math.sqrt(n)
+    assert abs(float(w.std()) / s - 1) < 0.03
+    # the sampled ω' are continuous (redrawn inside cells), not M node values
+    assert torch.unique(w).numel() > n // 2
+    # f held constant over cells of width h (in σ) changes the KL by about (β s h)²/24
+    h = 2 * 6.0 / M
+    assert abs(float(traj.kl[0, 0]) - (beta * s) ** 2 / 2) < 2 * (beta * s * h) ** 2 / 24 + 1e-6
+    # the within-cell redraw is exactly P0: with f ≡ 0 the noise is N(0, s²)
+    flat = sample_candidate_trajectories(pend, TiltedPolicy(_LinearOmegaTilt(0.0)), n, 1, "ihd", "cells", M,
+                                         torch.Generator().manual_seed(1), start=x.expand(n, 2),
+                                         keep_candidates=False)
+    z = (flat.states[:, 1, 1] - mean0) / s
+    assert abs(float(z.mean())) < 4 / math.sqrt(n) and abs(float(z.std()) - 1) < 0.03
+    assert float(flat.kl.abs().max()) < 1e-12

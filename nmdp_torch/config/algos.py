@@ -164,6 +164,12 @@ class PPOConfig:
 class CandidateScheme(StrEnum):
     random = "random"                 # M draws from P0 (self-normalised estimates)
     gauss_hermite = "gauss_hermite"   # M Gauss–Hermite nodes over the 1-D noise (deterministic)
+    cells = "cells"                   # M equal noise cells, the noise redrawn inside the chosen one
+
+
+class EvalScheme(StrEnum):
+    cells = "cells"                   # exact cell-wise tilt, its exact KL (unbiased for that policy)
+    random = "random"                 # SIR on M P0 draws (biased high, O(1/M)), KL by Gauss–Hermite
 
 
 @dataclass
@@ -185,9 +191,10 @@ class CandidateActorCriticConfig:
     num_trajectories: int = 64     # rollouts per iteration (per worker under torchrun)
     horizon: int = 300             # steps per rollout (FE stops at exit)
     burn_in: int = 100             # IH: steps before visits count as stationary
-    eval_rollouts: int = 256       # final Monte Carlo evaluation of J (metrics.json)
-    eval_candidates: int = 256     # ... next states by resampling this many P0 draws (SIR; 64 is biased high on IHD)
-    eval_kl_nodes: int = 32        # ... KL(Π‖P0) per step by this many Gauss–Hermite nodes
+    eval_rollouts: int = 512       # final Monte Carlo evaluation of J (metrics.json)
+    eval_scheme: EvalScheme = EvalScheme.cells  # ... how next states are drawn from Π_θ
+    eval_candidates: int = 128     # ... noise cells (cells) or P0 draws (random) per step
+    eval_kl_nodes: int = 32        # ... random only: KL(Π‖P0) per step by this many Gauss–Hermite nodes
     eval_burn_in: int = 200        # ... IH: steps discarded before averaging
 
 

@@ -20,7 +20,13 @@ tabular problem enumerates, so one Theorem 8 estimator serves both:
 * ``random``: M draws ε_i ~ N(0, σ0²/dt), base weights 1/M (self-normalised estimates,
   bias O(1/M));
 * ``gauss_hermite``: the M Gauss–Hermite nodes of N(0, σ0²/dt) with their weights
-  (deterministic, exact for polynomials of degree < 2M in ε).
+  (deterministic, exact for polynomials of degree < 2M in ε);
+* ``cells``: M equal cells of the standardised noise over ±``CELL_RANGE`` (the tails folded
+  into the end cells), the candidate at each cell's centre with the cell's probability mass.
+  Once a cell is chosen, the noise is redrawn *inside* it from P0 (:meth:`redraw_in_cells`),
+  so the process followed is exactly P0 tilted by exp(−f̃), f̃ = f_θ held at the cell centre
+  over each cell, and the candidates' KL is exactly that process's KL — an unbiased
+  evaluation of a policy within the cell width (0.047 σ at M = 256) of Π_θ.
 
 Ground truth (:meth:`PendulumLMDP.discretise`): the same passive dynamics on an (α, ω) grid,
 Gaussian weights over the ω cells (each cell's probability mass), with the α step dt × the ω
@@ -43,7 +49,8 @@ from .pendulum import PendulumSim, features, wrap_angle
 from .successors import Successors
 from .tabular import TabularProblem, make_problem
 
-SCHEMES = ("random", "gauss_hermite")
+SCHEMES = ("random", "gauss_hermite", "cells")
+CELL_RANGE = 6.0     # ``cells``: standard deviations of noise covered by equal cells
 
 
 @dataclass
@@ -130,6 +137,9 @@ class PendulumLMDP:
         if scheme == "gauss_hermite":
             x, log_w = gauss_hermite(M)
             return (x * self.noise_std).expand(num, M), log_w.expand(num, M)
+        if scheme == "cells":
+            z, log_mass = noise_cells(M)
+            return (z * self.noise_std).expand(num, M), log_mass.expand(num, M)
         raise ConfigError(f"algo.candidate_scheme must be one of {', '.join(SCHEMES)}, got {scheme!r}")
 
     def candidates(self, states: torch.Tensor, scheme: str, M: int,
@@ -143,6 +153,20 @@ class PendulumLMDP:
         seg = torch.arange(B).repeat_interleave(M)
         return Successors(seg=seg, log_base=log_base.reshape(-1), next=nxt, num_sources=B,
                           source=states)
+
+    def redraw_in_cells(self, states: torch.Tensor, cells: torch.Tensor, M: int,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+        """``cells`` scheme: successors (B, 2) of states (B, 2) with the noise drawn from P0
+        restricted to the chosen cell (B,) of M (inverse CDF of the truncated normal)."""
+        edges = cell_edges(M)
+        lo, hi = edges[cells], edges[cells + 1]
+        upper = lo + hi > 0                   # mirror the upper half: tail masses stay accurate
+        a, b = torch.where(upper, -hi, lo), torch.where(upper, -lo, hi)
+        pa, pb = torch.special.ndtr(a), torch.special.ndtr(b)
+        u = torch.rand(cells.shape[0], generator=generator, dtype=torch.float64)
+        z = torch.special.ndtri((pa + u * (pb - pa)).clamp(1e-300, 1 - 1e-16))
+        z = torch.where(upper, -z, z)
+        return self.step(states, z * self.noise_std)
 
     # ------------------------------------------------------------------ ground truth
     def discretise(self, d_omega: float, formulation: str, omega_max: float = 9.0,
@@ -202,6 +226,29 @@ class PendulumLMDP:
                             grid_shape=(n_alpha, n_omega),
                             extras={"alphas": alphas, "omegas": omegas, "states": states,
                                     "d_omega": dw, "omega_max": omega_max})
+
+
+@functools.lru_cache(maxsize=32)
+def cell_edges(M: int) -> torch.Tensor:
+    """M + 1 edges of the ``cells`` scheme on the standardised noise: ±∞ outside, equal cells
+    of width 2·CELL_RANGE/M inside."""
+    if M < 2:
+        raise ConfigError(f"the cells scheme needs at least 2 cells (candidates), got {M}")
+    e = torch.linspace(-CELL_RANGE, CELL_RANGE, M + 1, dtype=torch.float64)
+    e[0], e[-1] = -math.inf, math.inf
+    return e
+
+
+@functools.lru_cache(maxsize=32)
+def noise_cells(M: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centres and log probability masses (summing to 1) of the M cells of :func:`cell_edges`."""
+    e = cell_edges(M)
+    inner = torch.linspace(-CELL_RANGE, CELL_RANGE, M + 1, dtype=torch.float64)
+    centres = 0.5 * (inner[:-1] + inner[1:])
+    lo, hi = e[:-1], e[1:]
+    mass = torch.where(centres > 0, torch.special.ndtr(-lo) - torch.special.ndtr(-hi),
+                       torch.special.ndtr(hi) - torch.special.ndtr(lo))     # mirrored: accurate tails
+    return centres, torch.log(mass / mass.sum())
 
 
 @functools.lru_cache(maxsize=32)

@@ -57,6 +57,8 @@ class CandidateActorCriticTrainer(Trainer):
         a = cfg.algo
         self.scheme, self.M = value(a.candidate_scheme), int(a.candidates)
         self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
+        if int(a.eval_candidates) < 2:                             # ... and the final evaluation's
+            raise ConfigError(f"algo.eval_candidates must be >= 2, got {a.eval_candidates}")
         if self.formulation == "fe" and bool(self.problem.is_terminal(self.problem.start)):
             raise ConfigError("the start state (problem.alpha0, problem.omega0) is already in the first-exit "
                               "target (problem.terminal_angle, problem.terminal_speed): nothing to learn")
@@ -166,10 +168,15 @@ class CandidateActorCriticTrainer(Trainer):
         a = self.cfg.algo
         return monte_carlo_objective(self.problem, self.policy, self.formulation, self.gamma, num,
                                      int(a.eval_candidates), int(a.eval_kl_nodes),
-                                     generator(seed, "eval", self.rank), burn_in=int(a.eval_burn_in))
+                                     generator(seed, "eval", self.rank), burn_in=int(a.eval_burn_in),
+                                     scheme=value(a.eval_scheme))
 
     def final_metrics(self) -> dict[str, Any]:
-        mc = self.evaluate_objective(int(self.cfg.algo.eval_rollouts), self.cfg.seed)
+        a = self.cfg.algo
+        if self.rank == 0 and self.cfg.progress:      # minutes on IHD/IH: say what is running
+            print(f"final evaluation: {a.eval_rollouts} Monte Carlo rollouts on MuJoCo "
+                  f"({a.eval_scheme}, {a.eval_candidates} candidates per step) ...", file=sys.stderr, flush=True)
+        mc = self.evaluate_objective(int(a.eval_rollouts), self.cfg.seed)
         return {"objective": mc["objective"], "objective_stderr": mc["stderr"],
                 "optimum_discretised": self.optimum,
                 "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
@@ -205,7 +212,8 @@ class CandidateActorCriticTrainer(Trainer):
         grid = ground_truth.solve_on_grid(self.problem, self.formulation, self.gamma,
                                           *ground_truth.PLOT_GRID)
         show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
-                                             self.formulation, "random", int(self.cfg.algo.eval_candidates),
+                                             self.formulation, value(self.cfg.algo.eval_scheme),
+                                             int(self.cfg.algo.eval_candidates),
                                              generator(int(eval_cfg.seed), "plot"), keep_candidates=False)
         metrics["figure"] = plot_evaluation(self.problem, self.policy, self.critic, grid, show,
                                             self.formulation, os.path.join(out_dir, "evaluation.png"))
@@ -251,21 +259,28 @@ def evaluation_horizon(formulation: str, gamma: float | None, burn_in: int) -> i
 
 def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma: float | None, num: int,
                           candidates: int, kl_nodes: int, gen: torch.Generator, *,
-                          burn_in: int = 200) -> dict[str, float]:
+                          burn_in: int = 200, scheme: str = "cells") -> dict[str, float]:
     """J of the continuous tilted policy Π_θ ∝ P0 exp(−f_θ) on the real MuJoCo dynamics.
 
-    ``num`` rollouts; each next state drawn from ``candidates`` random P0 candidates
-    (sampling–importance–resampling, bias O(1/candidates)); the step's KL(Π_θ‖P0) computed by
-    ``kl_nodes``-point Gauss–Hermite quadrature over the noise (deterministic, accurate).
-    Returns the estimate, its standard error over rollouts, and (FE) the exit fraction.
+    ``num`` rollouts. ``scheme="cells"`` (default): the noise's ``candidates`` equal cells,
+    weights mass × exp(−f_θ(cell centre)), the noise redrawn from P0 inside the chosen cell:
+    the rollouts follow *exactly* the tilt by f_θ held constant over each cell, and the
+    cells' KL is exactly that policy's KL, so J is unbiased for it (within the cell width of
+    Π_θ). ``scheme="random"``: resampling of ``candidates`` P0 draws (SIR; the rollouts follow a
+    less tilted policy than the KL charged by ``kl_nodes`` Gauss–Hermite nodes, biased high
+    by O(1/candidates)). Returns the estimate, its standard error over rollouts, and (FE) the
+    exit fraction.
     """
     horizon = evaluation_horizon(formulation, gamma, burn_in)
-    traj = sample_candidate_trajectories(problem, policy, num, horizon, formulation, "random", candidates,
+    if scheme not in ("cells", "random"):
+        raise ConfigError(f"algo.eval_scheme must be cells or random, got {scheme!r}")
+    traj = sample_candidate_trajectories(problem, policy, num, horizon, formulation, scheme, candidates,
                                          gen, burn_in=burn_in if formulation == "ih" else 0,
-                                         keep_candidates=False, kl_nodes=kl_nodes)
+                                         keep_candidates=False, kl_nodes=kl_nodes if scheme == "random" else None)
     J, se = batch_objective(traj, formulation, gamma)
     out = {"objective": J, "stderr": se, "eval_rollouts": num, "eval_horizon": horizon,
-           "eval_candidates": candidates, "eval_kl_nodes": kl_nodes}
+           "eval_scheme": scheme, "eval_candidates": candidates,
+           "eval_kl_nodes": kl_nodes if scheme == "random" else None}
     if formulation == "fe":
         out["exit_fraction"] = float(traj.exited.double().mean())
     return out
