@@ -2,8 +2,6 @@
 # The MuJoCo pendulum as a continuous LMDP (docs/pendulum_lmdp.md): Theorem 8 with a neural
 # tilt f_θ(cos α, sin α, ω) and a neural TD(λ) critic, the tilt realised by candidates.
 # python train.py problem=pendulum_lmdp formulation=ihd|fe|ih
-# FE: add critic.hidden=[128,128] critic.epochs=30 algo.iterations=200 (within 5 % on every seed
-# tried; the default critic limits FE on some seeds, docs/pendulum_lmdp.md).
 defaults:
   - /schema/problem@problem: pendulum_lmdp
   - override /formulation: ihd
