@@ -269,6 +269,21 @@ def test_cli_train_resume_evaluate(cli, tmp_path):
     assert (tmp_path / "eval" / "evaluation.png").stat().st_size > 20_000
 
 
+@pytest.mark.parametrize("formulation,expected", [("fe", 256), ("ihd", 64), ("ih", 64)])
+def test_rollouts_per_iteration_default_by_formulation(tmp_path, formulation, expected):
+    """FE runs exit after ~26 steps, so its default batch is 256 rollouts (64 elsewhere)."""
+    from conftest import compose
+    from nmdp_torch.errors import ConfigError
+    from nmdp_torch.trainers import build_trainer
+    assert build_trainer(compose("problem=pendulum_lmdp", f"formulation={formulation}"),
+                         str(tmp_path)).num_trajectories == expected
+    assert build_trainer(compose("problem=pendulum_lmdp", f"formulation={formulation}", "algo.num_trajectories=8"),
+                         str(tmp_path)).num_trajectories == 8
+    with pytest.raises(ConfigError, match="algo.num_trajectories"):
+        build_trainer(compose("problem=pendulum_lmdp", f"formulation={formulation}", "algo.num_trajectories=0"),
+                      str(tmp_path))
+
+
 def test_bad_candidate_settings_fail_with_one_line(cli, tmp_path):
     r = cli("train.py", *TINY, "algo.candidates=0")
     assert r.returncode != 0 and r.stderr.strip().splitlines()[-1].startswith("error:")

@@ -188,7 +188,9 @@ class CandidateActorCriticConfig:
     cg_damping: float = 1e-3       # F + damping·I, relative to Σμ
     fisher_sources: int = 512      # visited states subsampled for Fisher products and the trust region
     iterations: int = 150
-    num_trajectories: int = 64     # rollouts per iteration (per worker under torchrun)
+    num_trajectories: Optional[int] = None  # rollouts per iteration (per worker under torchrun);
+                                   # null: 256 for FE (a run exits after ~26 steps: 64 gave too few
+                                   # visited states, FE missed 5 % on 1 of 3 seeds), 64 for IHD/IH
     horizon: int = 300             # steps per rollout (FE stops at exit)
     burn_in: int = 100             # IH: steps before visits count as stationary
     eval_rollouts: int = 512       # final Monte Carlo evaluation of J (metrics.json)

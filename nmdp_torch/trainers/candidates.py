@@ -56,6 +56,10 @@ class CandidateActorCriticTrainer(Trainer):
         self.problem = PendulumLMDP.from_config(cfg.problem)
         a = cfg.algo
         self.scheme, self.M = value(a.candidate_scheme), int(a.candidates)
+        self.num_trajectories = (int(a.num_trajectories) if a.num_trajectories is not None
+                                 else 256 if self.formulation == "fe" else 64)
+        if self.num_trajectories < 1:
+            raise ConfigError(f"algo.num_trajectories must be >= 1, got {a.num_trajectories}")
         self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
         if int(a.eval_candidates) < 2:                             # ... and the final evaluation's
             raise ConfigError(f"algo.eval_candidates must be >= 2, got {a.eval_candidates}")
@@ -84,7 +88,7 @@ class CandidateActorCriticTrainer(Trainer):
         a, f = self.cfg.algo, self.formulation
         t0 = time.perf_counter()
         traj = sample_candidate_trajectories(
-            self.problem, self.policy, a.num_trajectories, a.horizon, f, self.scheme, self.M,
+            self.problem, self.policy, self.num_trajectories, a.horizon, f, self.scheme, self.M,
             generator(self.cfg.seed, "rollout", self.rank, iteration), burn_in=a.burn_in if f == "ih" else 0)
         rollout_s = time.perf_counter() - t0
         self.samples += traj.num_transitions
