@@ -101,8 +101,7 @@ def throughput(B: int, M: int, repeats: int) -> dict:
                 for _ in range(steps):
                     succ = problem.candidates(y, scheme, M, gen)
                     lp = policy.log_prob(succ)
-                    pick = succ.sample(lp, gen)
-                    y = problem.redraw_in_cells(y, pick % M, M, gen) if scheme == "cells" else succ.next[pick]
+                    y = problem.next_states(y, succ, succ.sample(lp, gen), scheme, M, gen)
         return run
 
     def best(fn):

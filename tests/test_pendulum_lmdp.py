@@ -326,7 +326,7 @@ def test_cells_scheme_samples_the_exact_tilt_and_charges_its_kl(pend, M):
                                          start=x.expand(n, 2), keep_candidates=False)
     w = traj.states[:, 1, 1]
     assert abs(float(w.mean()) - (mean0 - beta * s * s)) < 4 * s / math.sqrt(n)
-    assert abs(float(w.std()) / s - 1) < 0.03
+    assert abs(float(w.std()) / s - 1) < 4 / math.sqrt(2 * n)          # 4 standard errors of a std
     # the sampled ω' are continuous (redrawn inside cells), not M node values
     assert torch.unique(w).numel() > n // 2
     # f held constant over cells of width h (in σ) changes the KL by about (β s h)²/24
@@ -337,5 +337,5 @@ def test_cells_scheme_samples_the_exact_tilt_and_charges_its_kl(pend, M):
                                          torch.Generator().manual_seed(1), start=x.expand(n, 2),
                                          keep_candidates=False)
     z = (flat.states[:, 1, 1] - mean0) / s
-    assert abs(float(z.mean())) < 4 / math.sqrt(n) and abs(float(z.std()) - 1) < 0.03
+    assert abs(float(z.mean())) < 4 / math.sqrt(n) and abs(float(z.std()) - 1) < 4 / math.sqrt(2 * n)
     assert float(flat.kl.abs().max()) < 1e-12

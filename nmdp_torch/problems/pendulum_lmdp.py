@@ -154,6 +154,16 @@ class PendulumLMDP:
         return Successors(seg=seg, log_base=log_base.reshape(-1), next=nxt, num_sources=B,
                           source=states)
 
+    def next_states(self, states: torch.Tensor, succ: Successors, pick: torch.Tensor, scheme: str, M: int,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+        """The successors (B, 2) of states (B, 2) given the drawn candidates ``pick`` (flat
+        indices into ``succ``, M contiguous per source): the candidate itself, or for ``cells``
+        the noise redrawn from P0 inside the chosen cell, so the process is exactly the
+        cell-wise tilt."""
+        if scheme != "cells":
+            return succ.next[pick]
+        return self.redraw_in_cells(states, pick % M, M, generator)
+
     def redraw_in_cells(self, states: torch.Tensor, cells: torch.Tensor, M: int,
                         generator: torch.Generator | None = None) -> torch.Tensor:
         """``cells`` scheme: successors (B, 2) of states (B, 2) with the noise drawn from P0
@@ -243,8 +253,8 @@ def cell_edges(M: int) -> torch.Tensor:
 def noise_cells(M: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Centres and log probability masses (summing to 1) of the M cells of :func:`cell_edges`."""
     e = cell_edges(M)
-    inner = torch.linspace(-CELL_RANGE, CELL_RANGE, M + 1, dtype=torch.float64)
-    centres = 0.5 * (inner[:-1] + inner[1:])
+    h = 2 * CELL_RANGE / M
+    centres = -CELL_RANGE + h * (torch.arange(M, dtype=torch.float64) + 0.5)
     lo, hi = e[:-1], e[1:]
     mass = torch.where(centres > 0, torch.special.ndtr(-lo) - torch.special.ndtr(-hi),
                        torch.special.ndtr(hi) - torch.special.ndtr(lo))     # mirrored: accurate tails

@@ -65,11 +65,7 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
             kls.append(policy.kl(problem.candidates(x, "gauss_hermite", kl_nodes)) if kl_nodes
                        else succ.expect(torch.exp(log_pi), log_pi - succ.log_base))
             qs.append(problem.q(x))
-            pick = succ.sample(log_pi, generator)
-            # cells: the chosen cell's noise is redrawn inside it, so the process is exactly
-            # P0 tilted by the cell-wise f (see PendulumLMDP); else the candidate itself.
-            nxt = (problem.redraw_in_cells(x, pick % M, M, generator) if scheme == "cells"
-                   else succ.next[pick])
+            nxt = problem.next_states(x, succ, succ.sample(log_pi, generator), scheme, M, generator)
             if keep_candidates:
                 nexts.append(succ.next.reshape(num, M, 2))
                 bases.append(succ.log_base.reshape(num, M))
