@@ -11,18 +11,41 @@ so this layer needs nothing from ``policies``. Conventions:
   from v = c_Π − ρ + Πv with μ·v = 0.
 
 c_Π(x) = q(x) + KL(Π(·|x) ‖ P0(·|x)) for LMDPs, Σ_{x'} Π(x'|x) q(x') for NMDPs.
+
+**Never silently wrong.** A policy that (nearly) traps itself makes I − Π_NN (nearly)
+singular, and a plain solve then returns any number, negative ones included. So:
+
+* The diagonal is never formed as 1 − Π(x|x) (which rounds to 0 when Π(x|x) = 1 − 1e-17):
+  every system is written as its *jump chain* (I − P̂) y = b̂, P̂ = D⁻¹ Π_offdiag, with D the
+  escape rate Σ_{x'≠x} Π(x'|x) summed from the off-diagonal edges (exact to rounding).
+* FE: states with no positive-probability path to a terminal, and every state that can reach
+  one, get v = +inf (``PolicyEvaluation.improper`` names them); J = +inf if μ0 weighs them.
+* Every solve is refined to a componentwise backward error at rounding, and the conditioning
+  of what remains is measured: ‖(I − P̂)⁻¹‖∞ = max of the expected number of jumps to exit,
+  t = (I − P̂)⁻¹ 1. Where t·ε is not small (a nearly closed class), the sparse solve cannot be
+  trusted and the system is re-solved by GTH elimination (subtraction-free, accurate
+  componentwise however ill-conditioned; dense, up to ``GTH_MAX_N`` unknowns), or, above
+  that, those states get v = +inf: an upper bound, never a value below the true one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 
-from ..problems.tabular import TabularProblem
-from .linalg import SparseSystem
+from ..problems.tabular import TabularProblem, reachable_to
+from .linalg import SingularSystemError, SparseSystem
+
+GTH_MAX_N = 2500          # dense GTH fallback up to this many unknowns (~5 s)
+MAX_JUMPS = 1e10          # expected jumps to exit above which the sparse solve is not trusted
+VERIFY_TOL = 1e-10        # componentwise backward error a solve must reach
+
+
+class NumericalError(RuntimeError):
+    """An exact routine could not verify its answer (and says where)."""
 
 
 @dataclass
@@ -33,6 +56,8 @@ class PolicyEvaluation:
     objective: float                 # J
     occupancy: torch.Tensor | None = None  # FE: m = μ0 + μΠ
     rho: float | None = None         # IH: average cost
+    improper: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # FE: states that may never exit
+    method: str = "sparse"           # how the systems were solved ("sparse", "gth", "…+inf")
 
 
 def step_cost(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
@@ -40,14 +65,22 @@ def step_cost(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
     pi = torch.exp(log_pi)
     n = problem.n
     if problem.cost_type == "lmdp":
-        kl = torch.zeros(n, dtype=pi.dtype).index_add(0, problem.edge_row, pi * (log_pi - problem.log_p0))
-        return problem.q + kl
+        return problem.q + kl_per_state(problem, log_pi)
     return torch.zeros(n, dtype=pi.dtype).index_add(0, problem.edge_row, pi * problem.q[problem.indices])
 
 
 def kl_per_state(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
     pi = torch.exp(log_pi)
-    return torch.zeros(problem.n, dtype=pi.dtype).index_add(0, problem.edge_row, pi * (log_pi - problem.log_p0))
+    # π log(π/p0) → 0 as π → 0; guard 0·(−inf)
+    terms = torch.where(pi > 0, pi * (log_pi - problem.log_p0), torch.zeros_like(pi))
+    return torch.zeros(problem.n, dtype=pi.dtype).index_add(0, problem.edge_row, terms)
+
+
+def escape_probability(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
+    """1 − Π(x|x) at every state, summed over the other successors (exact where Π(x|x) ≈ 1)."""
+    pi = torch.exp(log_pi.detach().to(torch.float64))
+    off = problem.indices != problem.edge_row
+    return torch.zeros(problem.n, dtype=pi.dtype).index_add(0, problem.edge_row[off], pi[off])
 
 
 def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: str,
@@ -58,53 +91,290 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     """
     log_pi = log_pi.detach().to(torch.float64)
     c = step_cost(problem, log_pi)
-    Pi = problem.csr(torch.exp(log_pi))
-    n = problem.n
-    I = sp.identity(n, format="csr")
+    chain = _Chain(problem, torch.exp(log_pi).numpy())
     cn, mu0 = c.numpy(), problem.mu0.numpy()
+    n = problem.n
     t = torch.as_tensor
     if formulation == "ihd":
-        system = SparseSystem(I - gamma * Pi)
-        v = system.solve(cn)
-        mu = system.solve(mu0, transpose=True) if visitation else np.full(n, np.nan)
-        return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v))
+        every = np.arange(n)
+        sol = chain.exit_solve(every, cn, visit_source=mu0 if visitation else None, gamma=float(gamma))
+        v, mu = sol.x, (sol.visits if visitation else np.full(n, np.nan))
+        return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v), method=sol.method)
     if formulation == "fe":
         N = problem.nonterminal.numpy()
         vT = problem.terminal_value().numpy()
-        PiN = Pi[N]
-        system = SparseSystem(sp.identity(N.size, format="csr") - PiN[:, N])
+        b = cn[N] + _rows_times(chain.Pi[N], vT, problem.terminal.numpy())
+        sol = chain.exit_solve(N, b, visit_source=mu0[N] if visitation else None)
         v = vT.copy()
-        v[N] = system.solve(cn[N] + PiN @ vT)
+        v[N] = sol.x
         mu = np.zeros(n)
-        mu[N] = system.solve(mu0[N], transpose=True) if visitation else np.nan
-        occupancy = mu0 + Pi.T @ mu
-        return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v), occupancy=t(occupancy))
+        mu[N] = sol.visits if visitation else np.nan
+        J = _dot_inf(mu0, v)
+        with np.errstate(invalid="ignore"):
+            occupancy = mu0 + chain.Pi.T @ np.where(np.isfinite(mu), mu, 0.0)
+        return PolicyEvaluation(t(v), t(mu), c, J, occupancy=t(occupancy), improper=N[sol.infinite],
+                                method=sol.method)
     if formulation == "ih":
-        mu, v, rho = _average_cost(problem, Pi, cn)
-        return PolicyEvaluation(t(v), t(mu), c, rho, rho=rho)
+        return _average_cost(problem, chain, c)
     raise ValueError(f"unknown formulation {formulation!r}")
 
 
-def _average_cost(problem: TabularProblem, Pi: sp.csr_matrix, c: np.ndarray):
+def _dot_inf(w: np.ndarray, v: np.ndarray) -> float:
+    """w·v with 0·inf = 0 (states no start reaches do not count)."""
+    keep = w != 0
+    return float(w[keep] @ v[keep])
+
+
+def _rows_times(P: sp.csr_matrix, x: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """P[:, cols] @ x[cols] without forming the column slice."""
+    return P @ np.where(cols, x, 0.0)
+
+
+class _Chain:
+    """A policy's transition matrix, for the jump-chain systems."""
+
+    def __init__(self, problem: TabularProblem, pi: np.ndarray):
+        self.problem = problem
+        self.n = problem.n
+        self.row = problem.edge_row.numpy()
+        self.col = problem.indices.numpy()
+        self.pi = pi
+        self.Pi = sp.csr_matrix((pi, self.col, problem.indptr.numpy()), shape=(self.n, self.n))
+
+    def exit_system(self, unknowns: np.ndarray, gamma: float = 1.0) -> "_ExitSystem":
+        return _ExitSystem(self, unknowns, gamma)
+
+    def exit_solve(self, unknowns: np.ndarray, b: np.ndarray, visit_source: np.ndarray | None = None,
+                   gamma: float = 1.0) -> "_ExitSolution":
+        system = self.exit_system(unknowns, gamma)
+        x = system.values(b)
+        visits = None if visit_source is None else system.visits(visit_source)
+        return _ExitSolution(x, visits, system.improper, system.method)
+
+
+@dataclass
+class _ExitSolution:
+    x: np.ndarray
+    visits: np.ndarray | None
+    infinite: np.ndarray      # bool over the unknowns: x = +inf there
+    method: str
+
+
+class _ExitSystem:
+    """x = b + γ Π_UU x on the states U = ``unknowns`` (every other state is an exit), and
+    the visits m = s + γ m Π_UU from a source s, in jump-chain form (module docstring).
+    Probability that leaves U, or that γ < 1 discounts away, is the exit."""
+
+    def __init__(self, chain: _Chain, unknowns: np.ndarray, gamma: float):
+        n, m = chain.n, unknowns.size
+        self.m, self.gamma, self.unknowns = m, gamma, unknowns
+        local = -np.ones(n, dtype=np.int64)
+        local[unknowns] = np.arange(m)
+        r, cl, pi = local[chain.row], local[chain.col], chain.pi
+        from_u = r >= 0
+        diag = chain.row == chain.col
+        inside = from_u & (cl >= 0) & ~diag
+        leaving = from_u & (cl < 0)
+        off = np.bincount(r[from_u & ~diag], pi[from_u & ~diag], m)
+        total = np.bincount(r[from_u], pi[from_u], m)
+        # escape rate D = 1 − γΠ(x|x) and exit rate (1 − γ)·1 + γ·Π(x → outside U), both summed
+        # from the edges, never formed by subtraction
+        self.D = (1.0 - gamma) * total + gamma * off if gamma < 1.0 else off
+        self.exit_rate = (1.0 - gamma) * total + gamma * np.bincount(r[leaving], pi[leaving], m)
+        # structural improperness (γ = 1): no positive-probability path out of U
+        self.infinite = np.zeros(m, dtype=bool)
+        self.trapped = np.zeros(m, dtype=bool)
+        if gamma >= 1.0:
+            pos = inside & (pi > 0)
+            G = sp.csr_matrix((np.ones(int(pos.sum())), (r[pos], cl[pos])), shape=(m, m))
+            exits = np.bincount(r[leaving & (pi > 0)], minlength=m) > 0
+            can_exit = reachable_to(G, exits)
+            if not can_exit.all():
+                self.infinite = reachable_to(G, ~can_exit)
+                self.trapped = ~can_exit
+        self.keep = np.flatnonzero(~self.infinite)
+        k = -np.ones(m, dtype=np.int64)
+        k[self.keep] = np.arange(self.keep.size)
+        e = inside & (k[np.maximum(r, 0)] >= 0) & (k[np.maximum(cl, 0)] >= 0)
+        sub = sp.csr_matrix((pi[e], (k[r[e]], k[cl[e]])), shape=(self.keep.size, self.keep.size))
+        self.Dk = self.D[self.keep]
+        self.A = sp.identity(self.keep.size, format="csr") - sp.diags(gamma / self.Dk) @ sub
+        self.sparse = SparseSystem(self.A)
+        self._trusted: bool | None = None
+        self._gth = None
+        self.bad = np.zeros(self.keep.size, dtype=bool)   # states beyond trust, set to +inf
+        self.method = "sparse"
+
+    # ------------------------------------------------------------------ conditioning
+    def _check_conditioning(self) -> None:
+        """Is the sparse solve trustworthy? ‖(I − P̂)⁻¹‖∞ is the largest expected number of
+        jumps to exit (bounded by 1/(1 − γ) when discounting)."""
+        if self._trusted is not None:
+            return
+        if self.gamma < 1.0 or self.keep.size == 0:
+            self._trusted = True
+            return
+        jumps = None
+        try:
+            jumps = self.sparse.solve(np.ones(self.keep.size))
+            self._trusted = bool(np.all(np.isfinite(jumps)) and self.sparse.backward_error <= VERIFY_TOL
+                                 and jumps.min() >= 1.0 - 1e-9 and jumps.max() <= MAX_JUMPS)
+        except SingularSystemError:
+            self._trusted = False
+        if not self._trusted:
+            self._use_fallback(jumps)
+
+    def _use_fallback(self, jumps) -> None:
+        """GTH when the sparse solve cannot be trusted; beyond GTH_MAX_N, +inf at the states
+        whose expected exit time is beyond trust."""
+        self._trusted = False
+        m = self.keep.size
+        if m <= GTH_MAX_N:
+            if self._gth is None:
+                self._gth = gth_factor(self.A.toarray(), self.exit_rate[self.keep] / self.Dk)
+            self.method = "gth"
+            return
+        if jumps is None:
+            raise NumericalError(f"a policy-evaluation system of {m} states is singular to working precision "
+                                 "and too large for the exact (GTH) fallback")
+        self.bad = ~np.isfinite(jumps) | (jumps > MAX_JUMPS) | (jumps < 1.0 - 1e-9)
+        self.method = "sparse+inf"
+
+    def _solve(self, rhs: np.ndarray, transpose: bool) -> np.ndarray:
+        self._check_conditioning()
+        if self._gth is not None:
+            return gth_solve(*self._gth, rhs, transpose=transpose)
+        try:
+            x = self.sparse.solve(rhs, transpose=transpose)
+        except SingularSystemError:
+            x = np.full_like(rhs, np.nan)
+        good = ~self.bad
+        if not (np.all(np.isfinite(x[good])) and self.sparse.backward_error <= VERIFY_TOL):
+            if self.keep.size <= GTH_MAX_N:
+                self._use_fallback(None)
+                return gth_solve(*self._gth, rhs, transpose=transpose)
+            raise NumericalError(f"a policy-evaluation system of {self.keep.size} states failed its residual "
+                                 f"check (componentwise backward error {self.sparse.backward_error:.2e})")
+        return x
+
+    # ------------------------------------------------------------------ answers
+    def values(self, b: np.ndarray) -> np.ndarray:
+        """x over the unknowns (+inf where the policy may never exit)."""
+        if self.trapped.any() and not np.all(b[self.trapped] > 0):
+            bad = int(self.unknowns[np.flatnonzero(self.trapped & ~(b > 0))[0]])
+            raise NumericalError(f"the policy never exits from state {bad}, whose cost is not positive: "
+                                 "its value is undefined")
+        bk = b[self.keep] / self.Dk
+        xk = self._solve(bk, transpose=False)
+        good = ~self.bad
+        if self._gth is None and np.all(b >= 0) and not np.all(xk[good] >= bk[good] * (1 - 1e-9)):
+            # non-negative data forces x ≥ b̂ (x = b̂ + P̂x, x ≥ 0): a violation is a wrong solve
+            if self.keep.size > GTH_MAX_N:
+                raise NumericalError("a policy-evaluation solve returned values below their one-step cost")
+            self._use_fallback(None)
+            xk = gth_solve(*self._gth, bk)
+        x = np.full(self.m, np.inf)
+        x[self.keep] = np.where(self.bad, np.inf, xk)
+        return x
+
+    def visits(self, source: np.ndarray) -> np.ndarray:
+        """m = s + γ m Π_UU: expected (discounted) visits before exit, from the source s."""
+        y = self._solve(source[self.keep], transpose=True)
+        out = np.full(self.m, np.nan)
+        out[self.keep] = np.where(self.bad, np.inf, y / self.Dk)
+        out[self.infinite] = np.where(source[self.infinite] > 0, np.inf, np.nan)
+        return out
+
+    @property
+    def improper(self) -> np.ndarray:
+        infinite = self.infinite.copy()
+        infinite[self.keep[self.bad]] = True
+        return infinite
+
+
+def gth_factor(A: np.ndarray, exit_prob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LU of the M-matrix A = I − P̂ by Grassmann–Taksar–Heyman elimination.
+
+    A's off-diagonal entries are ≤ 0 and its row sums are the exit probabilities
+    ``exit_prob`` ≥ 0 (given, not recomputed). Each pivot is recomputed as exit + Σ|off| of
+    its Schur-complement row, and every update adds numbers of one sign, so L and U are
+    accurate componentwise whatever the conditioning. Returns L (unit lower) and U.
+    """
+    S = A.astype(np.float64, copy=True)
+    e = exit_prob.astype(np.float64, copy=True)
+    m = S.shape[0]
+    L = np.eye(m)
+    U = np.zeros((m, m))
+    np.fill_diagonal(S, 0.0)   # diagonals are always recomputed
+    for k in range(m):
+        piv = e[k] - S[k, k + 1:].sum()          # S off-diagonals are ≤ 0
+        if piv <= 0:
+            raise NumericalError("GTH: the chain restricted to these states never exits (zero pivot)")
+        U[k, k] = piv
+        U[k, k + 1:] = S[k, k + 1:]
+        l = S[k + 1:, k] / piv                    # ≤ 0
+        L[k + 1:, k] = l
+        S[k + 1:, k + 1:] -= np.outer(l, S[k, k + 1:])   # adds non-positive terms off the diagonal
+        e[k + 1:] -= l * e[k]                     # adds non-negative terms
+        idx = np.arange(k + 1, m)
+        S[idx, idx] = 0.0
+    return L, U
+
+
+def gth_solve(L: np.ndarray, U: np.ndarray, b: np.ndarray, transpose: bool = False) -> np.ndarray:
+    """Solve with GTH factors; b is split into its signs so each triangular solve is
+    subtraction-free."""
+    from scipy.linalg import solve_triangular
+    out = np.zeros_like(b, dtype=np.float64)
+    for sign in (1.0, -1.0):
+        part = np.maximum(sign * b, 0.0)
+        if not part.any():
+            continue
+        if transpose:   # Aᵀ = Uᵀ Lᵀ
+            y = solve_triangular(U, part, trans="T", lower=False)
+            x = solve_triangular(L, y, trans="T", lower=True, unit_diagonal=True)
+        else:
+            y = solve_triangular(L, part, lower=True, unit_diagonal=True)
+            x = solve_triangular(U, y, lower=False)
+        out += sign * x
+    return out
+
+
+def _average_cost(problem: TabularProblem, chain: _Chain, c: torch.Tensor) -> PolicyEvaluation:
     """Stationary μ, average cost ρ and differential v for a unichain policy.
 
-    Pin a recurrent state k: the stationary equations with μ_k = 1 and the Poisson
-    equation with v_k = 0 share the matrix M = (I − Π) without row and column k.
+    Pin a state k: μ_x/μ_k is the expected number of visits to x between returns to k (a
+    first-exit visitation with k as the exit), and v with v_k = 0 is the first-exit value
+    of the cost c − ρ. Both are well conditioned only if the chain returns to k often, so k
+    is re-chosen as the most visited state when the first pin was rarely visited.
     """
     n = problem.n
+    cn = c.numpy()
     k = recurrent_state(problem)
-    keep = np.delete(np.arange(n), k)
-    M = (sp.identity(n, format="csr") - Pi)[keep][:, keep]
-    system = SparseSystem(M)
-    mu = np.empty(n)
-    mu[k] = 1.0
-    mu[keep] = system.solve(np.asarray(Pi[k, keep].todense()).ravel(), transpose=True)
-    mu /= mu.sum()
-    rho = float(mu @ c)
+    for _ in range(3):
+        keep = np.delete(np.arange(n), k)
+        system = chain.exit_system(keep)
+        if system.improper.any():
+            raise NumericalError(f"average cost: the policy never returns from state "
+                                 f"{int(keep[np.flatnonzero(system.improper)[0]])} to state {k} "
+                                 "(not unichain under this policy)")
+        row_k = np.zeros(n)
+        s, e = int(problem.indptr[k]), int(problem.indptr[k + 1])
+        row_k[chain.col[s:e]] = chain.pi[s:e]
+        mu = np.empty(n)
+        mu[k] = 1.0
+        mu[keep] = system.visits(row_k[keep])
+        mu /= mu.sum()
+        best = int(np.argmax(mu))
+        if mu[k] >= 0.1 * mu[best]:
+            break
+        k = best
+    rho = float(mu @ cn)
     v = np.zeros(n)
-    v[keep] = system.solve(c[keep] - rho)
+    v[keep] = system.values(cn[keep] - rho)
     v -= mu @ v
-    return mu, v, rho
+    t = torch.as_tensor
+    return PolicyEvaluation(t(v), t(mu), c, rho, rho=rho, method=system.method)
 
 
 def recurrent_state(problem: TabularProblem) -> int:

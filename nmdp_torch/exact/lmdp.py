@@ -18,6 +18,7 @@ polishes with Newton steps until the Bellman residual is below ``tol``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,8 +28,8 @@ from scipy.sparse import csgraph
 
 from ..problems.successors import segment_logsumexp
 from ..problems.tabular import TabularProblem
-from .evaluation import evaluate_policy
-from .linalg import SparseSystem
+from .evaluation import NumericalError, evaluate_policy
+from .linalg import SingularSystemError, SparseSystem
 
 Z_MIN = 1e-250  # below this z-space solutions lose their digits to underflow
 
@@ -74,18 +75,55 @@ def bellman_residual(problem: TabularProblem, v: torch.Tensor, formulation: str,
 
 def solve(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
           tol: float = 1e-12, max_newton: int = 100) -> Solution:
-    """The optimal value, policy and objective of an LMDP (see module docstring)."""
+    """The optimal value, policy and objective of an LMDP (see module docstring).
+
+    The answer is verified: the Bellman residual of the returned v (the one reported in
+    ``Solution.residual``) is at most ``ACCEPT`` × max(1, max|v|). Starts are tried in order
+    (the z-space answer, then the passive policy, which is always proper) and log-space
+    value iteration is the last resort; if none verifies, :class:`NumericalError` is raised
+    rather than a wrong answer returned.
+    """
     if problem.cost_type != "lmdp":
         raise ValueError("solve() is for LMDP costs; use exact.nmdp.solve for NMDPs")
-    if formulation == "fe":
-        v, method = _fe_z(problem)
-    elif formulation == "ih":
-        v, method = _ih_z(problem)
-    elif formulation == "ihd":
-        v, method = problem.q.clone(), "newton"
-    else:
+    if formulation not in ("fe", "ih", "ihd"):
         raise ValueError(f"unknown formulation {formulation!r}")
-    return _newton(problem, formulation, gamma, v, tol, max_newton, method)
+    starts = {"fe": [lambda: _fe_z(problem)], "ih": [lambda: _ih_z(problem)],
+              "ihd": [lambda: (problem.q.clone(), "newton")]}[formulation]
+    starts.append(lambda: (_passive_value(problem, formulation, gamma), "passive"))
+    best, failures = None, []
+    for start in starts:
+        try:
+            with np.errstate(all="ignore"):
+                v, method = start()
+            if not bool(torch.isfinite(v).all()):
+                failures.append(f"{method}: non-finite start")
+                continue
+            sol = _newton(problem, formulation, gamma, v, tol, max_newton, method)
+        except (NumericalError, SingularSystemError) as e:
+            failures.append(str(e))
+            continue
+        if _verified(sol):
+            return sol
+        failures.append(f"{sol.method}: residual {sol.residual:.3g}")
+        if best is None or sol.residual < best.residual:
+            best = sol
+    if problem.n <= VALUE_ITERATION_MAX_N:
+        v0 = best.v if best is not None and bool(torch.isfinite(best.v).all()) else None
+        sol = solve_by_iteration(problem, formulation, gamma, tol=tol, v0=v0)
+        if _verified(sol):
+            return sol
+        failures.append(f"value iteration: residual {sol.residual:.3g} after {sol.iterations} sweeps")
+    raise NumericalError(f"lmdp.solve({formulation}) could not verify any answer on {problem.name} "
+                         f"({problem.n} states): " + "; ".join(failures))
+
+
+ACCEPT = 1e-9                 # verified: max|Bellman residual| ≤ ACCEPT · max(1, max|v|)
+VALUE_ITERATION_MAX_N = 200_000
+
+
+def _verified(sol: "Solution") -> bool:
+    scale = max(1.0, float(sol.v.abs().max())) if bool(torch.isfinite(sol.v).all()) else math.inf
+    return math.isfinite(sol.objective) and sol.residual <= ACCEPT * scale
 
 
 def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
@@ -252,27 +290,51 @@ def _path_value(problem: TabularProblem, targets: np.ndarray) -> torch.Tensor:
 
 
 def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution:
-    """Soft policy iteration: Π ← P0 exp(−ḡ v) normalised, v ← exact value of Π."""
+    """Soft policy iteration: Π ← P0 exp(−ḡ v) normalised, v ← exact value of Π.
+
+    Stops at a residual of ``tol`` × max(1, max|v|), or when the residual stops shrinking
+    (rounding). The residual reported is that of the v returned."""
     g = gbar(formulation, gamma)
-    scale = max(1.0, float(v.abs().max()))
-    it = 0
+
+    def residual(v, rho):
+        return bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
+
     rho = None
     if formulation == "ih":
         rho = evaluate_policy(problem, tilted_log_pi(problem, g * v), "ih").rho
-    res = bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
-    while res > tol * scale and it < max_newton:
+    res = residual(v, rho)
+    best = (res, v, rho)
+    it = stalled = 0
+    while it < max_newton:
+        scale = max(1.0, float(v.abs().max()))
+        # near rounding the residual jitters instead of shrinking: stop once it has not
+        # improved for 3 steps (far from it, Newton may well raise the residual for a while)
+        if res <= tol * scale or (stalled >= 3 and best[0] <= 1e-6 * scale):
+            break
         ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma, visitation=False)
+        if not bool(torch.isfinite(ev.v).all()):
+            raise NumericalError(f"{method}: a Newton iterate's policy never exits from "
+                                 f"{int((~torch.isfinite(ev.v)).sum())} states")
         v, rho = ev.v, ev.rho
         it += 1
-        res = bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
-        scale = max(1.0, float(v.abs().max()))
+        res = residual(v, rho)
+        if res < best[0]:
+            best, stalled = (res, v, rho), 0
+        else:
+            stalled += 1
+    res, v, rho = best
     log_pi = tilted_log_pi(problem, g * v)
-    ev = evaluate_policy(problem, log_pi, formulation, gamma, visitation=False)
     if formulation == "ih":
-        v = ev.v  # normalised so that μ*·v = 0
+        ev = evaluate_policy(problem, log_pi, "ih")
+        mu = ev.mu
+        v = v - float(mu @ v)            # normalised so that μ*·v = 0 (the residual is shift-invariant)
+        objective, rho = ev.rho, ev.rho
+        res = residual(v, rho)
+    else:
+        objective = float(problem.mu0 @ v)
     method = method if it == 0 else f"{method}+newton" if method != "newton" else "newton"
-    return Solution(v=v, tilt=g * v, objective=ev.objective, log_pi=log_pi, residual=res,
-                    iterations=it, method=method, rho=ev.rho)
+    return Solution(v=v, tilt=g * v, objective=objective, log_pi=log_pi, residual=res,
+                    iterations=it, method=method, rho=rho)
 
 
 def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
@@ -293,7 +355,6 @@ def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float |
     if problem.cost_type != "lmdp":
         raise ValueError("solve_by_iteration() is for LMDP costs")
     g = gbar(formulation, gamma)
-    P = problem.scipy_P0()
     q = problem.q.numpy()
     term = problem.terminal.numpy() if formulation == "fe" else np.zeros(problem.n, dtype=bool)
     v = q.copy() if v0 is None else np.asarray(v0, dtype=np.float64).copy()
@@ -301,9 +362,15 @@ def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float |
     ref = int(np.argmin(np.where(term, np.inf, q))) if formulation == "ih" else 0
     res, rho = np.inf, None
 
+    indptr, cols = problem.indptr.numpy(), problem.indices.numpy()
+    rows, log_p0 = problem.edge_row.numpy(), problem.log_p0.numpy()
+
     def T(v):
-        m = v.min()
-        return q - np.log(P @ np.exp(-g * (v - m))) + g * m
+        # log Σ P0 e^{−ḡv} per row, shifted by each row's own max: no underflow however far
+        # apart the values of different rows are
+        a = log_p0 - g * v[cols]
+        m = np.maximum.reduceat(a, indptr[:-1])
+        return q - (m + np.log(np.bincount(rows, np.exp(a - m[rows]), problem.n)))
 
     for it in range(1, max_iterations + 1):
         tv = T(v)
