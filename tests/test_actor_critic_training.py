@@ -60,3 +60,33 @@ def test_nmdp_cost_with_weight_decay_approaches_the_infimum(tmp_path):
         assert m["optimum_attained_by_family"] is False
         gaps.append(m["relative_gap"])
     assert 0 < gaps[1] < gaps[0] and gaps[1] < 0.06, gaps
+
+
+def _logged(tmp_path, tag):
+    import glob
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    ea = EventAccumulator(glob.glob(str(tmp_path / "**" / "events.out.tfevents*"), recursive=True)[0]
+                          .rsplit("/", 1)[0])
+    ea.Reload()
+    return [e.value for e in ea.Scalars(tag)]
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_default_run_never_logs_an_objective_below_the_optimum_or_walks_into_a_trap(tmp_path, seed):
+    """Issue 10: seed 1 of the default run once stepped into a nearly absorbing corner
+    (J = 2.4e5, and −7.5e19 from the old evaluator). Every logged J is ≥ J*, and none
+    above the starting policy's."""
+    m = train(tmp_path, f"seed={seed}")
+    J = _logged(tmp_path, "objective")
+    gap = _logged(tmp_path, "relative_gap")
+    assert min(gap) >= -1e-12 and max(J) <= J[0] * (1 + 1e-9), (min(gap), max(J))
+    assert m["relative_gap"] <= 0.01
+
+
+def test_without_the_trap_guards_the_trap_is_reached_and_valued_honestly(tmp_path):
+    """The guards are what keeps seed 1 out of the trap; without them the exact evaluation
+    still reports the trapped policy's true, large J (never one below J*)."""
+    train(tmp_path, "seed=1", "algo.min_escape=null", "algo.max_objective_ratio=null", "algo.iterations=12")
+    J, gap = _logged(tmp_path, "objective"), _logged(tmp_path, "relative_gap")
+    assert max(J) > 1e3 and min(gap) >= -1e-12

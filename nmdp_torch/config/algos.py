@@ -32,6 +32,8 @@ class ActorCriticConfig:
     horizon: int = 200             # max steps per rollout (FE truncates, IHD: γ^horizon is the bias)
     burn_in: int = 50              # IH: steps discarded before visits count as stationary
     max_kl: Optional[float] = 0.1   # trust region for sampled steps: mean KL(Π_old‖Π_new) per visited state
+    min_escape: Optional[float] = 1e-6        # FE: refuse steps that leave a state escape prob. 1 − Π(x|x) below this
+    max_objective_ratio: Optional[float] = 10.0  # refuse sampled steps that multiply the exact J by more than this
     weight_decay: float = 0.0      # L2 penalty on θ; needed for NMDP costs (see README)
     grad_clip: Optional[float] = None
     eval_every: int = 1            # iterations between exact evaluations (tabular)

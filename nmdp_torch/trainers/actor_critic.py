@@ -30,7 +30,7 @@ from ..config import value
 from ..critics import CriticBatch, build_tabular_critic
 from ..errors import ConfigError
 from ..exact import lmdp, nmdp
-from ..exact.evaluation import evaluate_policy, step_cost
+from ..exact.evaluation import NumericalError, escape_probability, evaluate_policy, step_cost
 from ..gradients.infinite_horizon import (exact_visitation, sampled_visitation, tabular_gradient,
                                          theorem8_w)
 from ..gradients.natural import natural_direction
@@ -90,6 +90,7 @@ class ActorCriticTrainer(Trainer):
         }[self.optimizer_name]()
         self.all_successors = self.problem.successors()
         self.last_step_kl = math.inf   # KL of the previous policy step (critic memory reuse)
+        self._last_objective, self._last_objective_iteration = math.nan, -1
 
     def _solve_optimum(self):
         p = self.problem
@@ -113,7 +114,8 @@ class ActorCriticTrainer(Trainer):
                 eta, J_new = self.line_search(direction, step.grads, step.objective)
                 step.info.update(step_size=eta, relative_decrease=(step.objective - J_new) / max(abs(J_new), 1e-300))
             else:
-                step.info["step_size"] = self.trust_region_step(direction, step, before, float(self.cfg.algo.lr))
+                step.info["step_size"] = self.trust_region_step(direction, step, before, float(self.cfg.algo.lr),
+                                                                log_pi)
         else:
             for p, g in zip(self.params, step.grads):
                 p.grad = g
@@ -195,9 +197,48 @@ class ActorCriticTrainer(Trainer):
                 p.sub_(eta * d)
 
     def trust_region_step(self, direction: list[torch.Tensor], step: GradientStep, before: torch.Tensor,
-                          eta: float) -> float:
+                          eta: float, log_pi: torch.Tensor) -> float:
         return trust_region_step(self.params, direction, eta, self.cfg.algo.max_kl,
-                                 lambda: self.step_kl(step, before))
+                                 lambda: self.step_kl(step, before), refuse=self.trap_guard(log_pi))
+
+    def trap_guard(self, log_pi: torch.Tensor):
+        """A check that refuses steps into traps (None if both guards are off).
+
+        * ``algo.min_escape`` (first exit): no non-terminal state may be made nearly absorbing,
+          i.e. get an escape probability 1 − Π(x|x) below it (and below what it had). It reads
+          only the policy, and a nearly absorbing state is never optimal where q > 0.
+        * ``algo.max_objective_ratio``: the exact J after the step may not exceed this many
+          times the J before (nor be +inf). A safety net of the tabular harness, which knows J
+          exactly; it catches the traps that no single state shows (a nearly closed cluster).
+        """
+        a, p = self.cfg.algo, self.problem
+        min_escape = a.min_escape if self.formulation == "fe" else None
+        ratio = a.max_objective_ratio
+        if min_escape is None and ratio is None:
+            return None
+        N = p.nonterminal
+        escape_before = escape_probability(p, log_pi)[N]
+        J_before = None
+        if ratio is not None:
+            J_before = self._last_objective if self._last_objective_iteration == self.iteration else \
+                evaluate_policy(p, log_pi, self.formulation, self.gamma, visitation=False).objective
+
+        def refuse() -> bool:
+            new = self.edge_log_probs()
+            if min_escape is not None:
+                esc = escape_probability(p, new)[N]
+                if bool(((esc < min_escape) & (esc < escape_before)).any()):
+                    return True
+            if ratio is not None:
+                try:
+                    J = evaluate_policy(p, new, self.formulation, self.gamma, visitation=False).objective
+                except NumericalError:
+                    return True
+                if not math.isfinite(J) or J > J_before + (ratio - 1.0) * max(abs(J_before), 1e-12):
+                    return True
+            return False
+
+        return refuse
 
     def line_search(self, direction: list[torch.Tensor], grads: list[torch.Tensor], J: float,
                     c1: float = 1e-4, max_halvings: int = 30) -> tuple[float, float]:
@@ -248,7 +289,12 @@ class ActorCriticTrainer(Trainer):
             if self.formulation == "ih":  # differential values: compare up to the constant
                 v_c = v_c - mu @ v_c
             out["critic_error"] = float(torch.sqrt(mu @ (v_c - v_x) ** 2))
-        self._last_objective = ev.objective
+        # J ≥ J* for every policy: a logged objective below the optimum is a bug, not news
+        J_star = self.optimum.objective
+        if ev.objective < J_star - 1e-9 * max(1.0, abs(J_star)):
+            raise NumericalError(f"exact evaluation gave J = {ev.objective!r} below the optimum J* = {J_star!r} "
+                                 f"at iteration {self.iteration}")
+        self._last_objective, self._last_objective_iteration = ev.objective, self.iteration
         return out
 
     def relative_gap(self, J: float) -> float:
@@ -325,18 +371,24 @@ def mean_step_kl(policy, succ: Successors, mu: torch.Tensor, before: torch.Tenso
 
 
 def trust_region_step(params: list[torch.Tensor], direction: list[torch.Tensor], eta: float,
-                      max_kl: float | None, step_kl, max_halvings: int = 20) -> float:
+                      max_kl: float | None, step_kl, max_halvings: int = 20, refuse=None) -> float:
     """θ ← θ − η d, halving η until ``step_kl()`` (the mean KL of the step) is at most
-    ``max_kl`` (a TRPO-style trust region: one bad critic fit cannot throw the policy far).
-    Returns the step size taken."""
+    ``max_kl`` (a TRPO-style trust region: one bad critic fit cannot throw the policy far)
+    and ``refuse()`` (a trap check, if given) has no objection. Returns the step size taken;
+    0 (the policy unchanged) if every step was refused."""
     start = [p.detach().clone() for p in params]
     for _ in range(max_halvings):
         with torch.no_grad():
             for p, p0, d in zip(params, start, direction):
                 p.copy_(p0 - eta * d)
-        if max_kl is None or step_kl() <= max_kl:
-            break
+        if (max_kl is None or step_kl() <= max_kl) and (refuse is None or not refuse()):
+            return eta
         eta *= 0.5
+    if refuse is not None and refuse():
+        with torch.no_grad():
+            for p, p0 in zip(params, start):
+                p.copy_(p0)
+        return 0.0
     return eta
 
 
