@@ -1,36 +1,90 @@
 #!/usr/bin/env python
-"""Exact solvers and the exact-critic trainer on grid worlds from 10² to 10⁶ states.
+"""Exact LMDP solvers from 10⁴ to 10⁷ states: the current solver beside the one before
+issue 10 (``benchmarks/legacy``), in one run.
 
-    python benchmarks/tabular.py                 # sides 10 32 100 316 1000, trainer up to 316
-    python benchmarks/tabular.py --quick         # sides 10 32
+    python benchmarks/tabular.py                       # 10⁴ … 10⁶ states, old solver up to 10⁵
+    python benchmarks/tabular.py --sizes 1e4 1e5 1e6 1e7 --old-max 1e6
+    python benchmarks/tabular.py --quick               # 10⁴ only (a smoke test)
+    python benchmarks/tabular.py --train-max 1e5       # also the critic=exact trainer up to 10⁵
 
-For each open grid world (goal bottom-right, step cost 1, γ = 0.95) and each formulation:
-the exact solver's wall time (``nmdp_torch.exact.lmdp.solve``: z-space solve or
-eigenvector, then log-space Newton until the Bellman residual is at rounding level), and
-the ``critic=exact`` trainer's wall time and iterations from f = 0 to relative_gap ≤ 1e-6.
-Prints a table and writes benchmarks/results/tabular.json.
+Problems, each at every size and formulation (FE, IHD with γ = 0.95, IH):
+open grids and four-room grids (goal bottom-right, step cost 1, passive random walk over
+stay + 4 neighbours) and random graphs (self-loop, ring edge and 4 random successors per
+state: an expander, where multigrid-style methods behave differently from grids).
+
+Each solve runs in a fresh process, so the peak memory reported (resident set size) is that
+solve's: problem construction included. The Bellman residual is recomputed here on the v
+each solver returns, relative to max|v|. Prints a table, writes benchmarks/results/NAME.json
+after every row.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
+import resource
+import subprocess
 import sys
-import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import torch  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
 
 from benchmarks._common import table, write_results  # noqa: E402
-from nmdp_torch.exact import lmdp  # noqa: E402
-from nmdp_torch.problems.gridworld import grid_world  # noqa: E402
 
 GAMMA = 0.95
+FAMILIES = ("open", "rooms", "random")
 
 
-def train_exact(side: int, form: str) -> dict:
+def build(family: str, states: int, form: str):
+    from nmdp_torch.problems.gridworld import grid_world
+    from nmdp_torch.problems.random_graph import random_graph
+    if family == "random":
+        return random_graph(states, 4, seed=0, formulation=form)
+    side = int(round(math.sqrt(states)))
+    return grid_world(side, side, layout="open" if family == "open" else "rooms", formulation=form)
+
+
+def one(spec: dict) -> dict:
+    """Run one solve in this process (called in a child) and return its row."""
+    import torch
+    torch.set_num_threads(1)
+    from nmdp_torch.exact import lmdp
+    t = time.perf_counter()
+    p = build(spec["family"], spec["states"], spec["form"]).validate(spec["form"], GAMMA)
+    build_s = time.perf_counter() - t
+    if spec["solver"] == "old":
+        sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+        from legacy import lmdp as solver
+    else:
+        solver = lmdp
+    t = time.perf_counter()
+    error = None
+    try:
+        sol = solver.solve(p, spec["form"], GAMMA)
+    except Exception as e:   # an old-solver failure is a result, not a crash
+        sol, error = None, f"{type(e).__name__}: {e}"[:200]
+    solve_s = time.perf_counter() - t
+    row = {**spec, "n": p.n, "build_s": build_s, "solve_s": solve_s,
+           "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+    if sol is None:
+        return {**row, "error": error}
+    v = sol.v
+    finite = bool(torch.isfinite(v).all())
+    res = lmdp.bellman_residual(p, v, spec["form"], GAMMA, sol.rho).abs().max().item() if finite else math.inf
+    row.update(method=sol.method, optimum=sol.objective, reported_residual=sol.residual,
+               relative_residual=res / max(1.0, float(v.abs().max())) if finite else math.inf)
+    if spec.get("train"):
+        row.update(train_exact(spec))
+    return row
+
+
+def train_exact(spec: dict) -> dict:
+    """The critic=exact trainer from f = 0 to a relative gap of 1e-6 (grids only)."""
+    import tempfile
+
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
@@ -38,9 +92,11 @@ def train_exact(side: int, form: str) -> dict:
     from nmdp_torch.trainers import build_trainer
     config.register()
     GlobalHydra.instance().clear()
-    conf = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
-    with initialize_config_dir(config_dir=conf, version_base=None):
-        cfg = compose("train", overrides=[f"problem.height={side}", f"problem.width={side}", f"formulation={form}",
+    side = int(round(math.sqrt(spec["states"])))
+    layout = "open" if spec["family"] == "open" else "rooms"
+    with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
+        cfg = compose("train", overrides=[f"problem.height={side}", f"problem.width={side}",
+                                          f"problem.layout={layout}", f"formulation={spec['form']}",
                                           f"formulation.gamma={GAMMA}", "critic=exact", "algo.iterations=100",
                                           "algo.target_gap=1e-6", "progress=false", "checkpoint_every=100000"])
     with tempfile.TemporaryDirectory() as d:
@@ -52,33 +108,43 @@ def train_exact(side: int, form: str) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sides", type=int, nargs="+", default=[10, 32, 100, 316, 1000])
-    ap.add_argument("--max-train-side", type=int, default=316)
-    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--sizes", type=float, nargs="+", default=[1e4, 1e5, 1e6])
+    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
     ap.add_argument("--formulations", nargs="+", default=["fe", "ihd", "ih"])
+    ap.add_argument("--old-max", type=float, default=1e5, help="run the old solver up to this many states")
+    ap.add_argument("--train-max", type=float, default=0, help="run the critic=exact trainer up to this many states")
+    ap.add_argument("--timeout", type=float, default=3600, help="seconds per solve")
+    ap.add_argument("--quick", action="store_true")
     ap.add_argument("--name", default="tabular", help="results file benchmarks/results/NAME.json")
+    ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.one:
+        print(json.dumps(one(json.loads(args.one)), default=float))
+        return
     if args.quick:
-        args.sides, args.max_train_side = [10, 32], 32
-    torch.set_num_threads(1)
+        args.sizes, args.families = [1e4], ["open", "random"]
     rows = []
-    for side in args.sides:
-        for form in args.formulations:
-            t = time.perf_counter()
-            p = grid_world(side, side, formulation=form).validate(form, GAMMA)
-            build = time.perf_counter() - t
-            t = time.perf_counter()
-            sol = lmdp.solve(p, form, GAMMA)
-            row = {"states": p.n, "formulation": form, "build_s": build, "solve_s": time.perf_counter() - t,
-                   "method": sol.method, "newton_steps": sol.iterations, "residual": sol.residual,
-                   "optimum": sol.objective}
-            if side <= args.max_train_side:
-                row.update(train_exact(side, form))
-            rows.append(row)
-            print(table([row], list(row)), flush=True)
-            write_results(args.name, {"gamma": GAMMA, "rows": rows, "complete": False})  # keep what is done
-    cols = ["states", "formulation", "solve_s", "method", "newton_steps", "residual", "train_s",
-            "train_iterations", "train_gap"]
+    cols = ["family", "states", "form", "solver", "solve_s", "peak_rss_gb", "relative_residual", "method", "optimum"]
+    for states in [int(s) for s in args.sizes]:
+        for family in args.families:
+            for form in args.formulations:
+                for solver in ("new", "old"):
+                    if solver == "old" and states > args.old_max:
+                        continue
+                    spec = {"family": family, "states": states, "form": form, "solver": solver,
+                            "train": solver == "new" and family != "random" and states <= args.train_max}
+                    t = time.perf_counter()
+                    try:
+                        out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", json.dumps(spec)],
+                                             capture_output=True, text=True, timeout=args.timeout)
+                        row = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else \
+                            {**spec, "error": out.stderr.strip().splitlines()[-1][:200] if out.stderr else "failed"}
+                    except subprocess.TimeoutExpired:
+                        row = {**spec, "error": f"timed out after {args.timeout:.0f} s"}
+                    row["wall_s"] = time.perf_counter() - t
+                    rows.append(row)
+                    print(table([row], cols + (["error"] if "error" in row else [])), flush=True)
+                    write_results(args.name, {"gamma": GAMMA, "rows": rows, "complete": False})
     print("\n" + table(rows, cols))
     print("wrote", write_results(args.name, {"gamma": GAMMA, "rows": rows, "complete": True}))
 

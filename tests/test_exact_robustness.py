@@ -98,8 +98,8 @@ def log_space_value_iteration(problem, formulation, gamma=None, tol=1e-13, max_s
     return v, (rho if formulation == "ih" else float(problem.mu0.numpy() @ v))
 
 
-def assert_matches_reference(problem, formulation, gamma=None):
-    sol = lmdp.solve(problem, formulation, gamma)
+def assert_matches_reference(problem, formulation, gamma=None, method="auto"):
+    sol = lmdp.solve(problem, formulation, gamma, method=method)
     v_ref, J_ref = log_space_value_iteration(problem, formulation, gamma)
     scale = max(1.0, float(np.abs(v_ref).max()))
     # the residual reported is the residual of the v returned, and it is at rounding
@@ -253,3 +253,31 @@ def test_escape_probability_is_exact_where_staying_rounds_to_one():
     f[x] = -50.0
     esc = escape_probability(p, lmdp.tilted_log_pi(p, f))[x]
     assert 0 < float(esc) < 1e-20     # 1 − Π(x|x) would be exactly 0 here
+
+
+# ---------------------------------------------------------------------- the large-problem path
+@pytest.mark.parametrize("family", ["fe", "far", "ih", "ihd"])
+def test_ordered_sweeps_match_the_reference(family):
+    """The solver used above 5·10⁴ states (ordered Gauss–Seidel in log space, no linear
+    algebra), on the same ill-conditioned families."""
+    for seed in range(4):
+        if family == "fe":
+            p, form, gamma = reproducer_fe(4000 + seed, n=10 + 5 * seed), "fe", None
+        elif family == "far":
+            p, form, gamma = far_chain(4000 + seed), "fe", None
+        elif family == "ih":
+            p, form, gamma = reproducer_ih(4000 + seed, n=16, q_range=(1, 100)), "ih", None
+        else:
+            p, form, gamma = reproducer_ih(4000 + seed, n=16, q_range=(1, 300), formulation="ihd"), "ihd", 0.99
+        sol = assert_matches_reference(p, form, gamma, method="sweep")
+        assert sol.method == "sweep", sol.method   # verified by itself, no fallback needed
+
+
+def test_sweeps_agree_with_the_direct_solver_on_a_four_room_grid():
+    from nmdp_torch.problems.gridworld import grid_world
+    for form in ("fe", "ihd", "ih"):
+        p = grid_world(40, 40, layout="rooms", formulation=form).validate(form, 0.99)
+        a, b = lmdp.solve(p, form, 0.99, method="sweep"), lmdp.solve(p, form, 0.99, method="direct")
+        assert a.method == "sweep"
+        assert a.objective == pytest.approx(b.objective, rel=1e-10)
+        assert torch.allclose(a.v - a.v.mean(), b.v - b.v.mean(), atol=1e-8 * float(b.v.abs().max()))

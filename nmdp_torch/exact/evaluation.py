@@ -84,10 +84,12 @@ def escape_probability(problem: TabularProblem, log_pi: torch.Tensor) -> torch.T
 
 
 def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: str,
-                    gamma: float | None = None, visitation: bool = True) -> PolicyEvaluation:
+                    gamma: float | None = None, visitation: bool = True,
+                    v0: torch.Tensor | None = None) -> PolicyEvaluation:
     """v, μ and J of the policy with edge log-probabilities ``log_pi``.
 
     ``visitation=False`` skips μ (one transposed solve) for IHD and FE when only v is needed.
+    ``v0``: a guess of v (the previous Newton iterate) that iterative solvers start from.
     """
     log_pi = log_pi.detach().to(torch.float64)
     c = step_cost(problem, log_pi)
@@ -97,14 +99,16 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     t = torch.as_tensor
     if formulation == "ihd":
         every = np.arange(n)
-        sol = chain.exit_solve(every, cn, visit_source=mu0 if visitation else None, gamma=float(gamma))
+        x0 = None if v0 is None else v0.numpy()
+        sol = chain.exit_solve(every, cn, visit_source=mu0 if visitation else None, gamma=float(gamma), x0=x0)
         v, mu = sol.x, (sol.visits if visitation else np.full(n, np.nan))
         return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v), method=sol.method)
     if formulation == "fe":
         N = problem.nonterminal.numpy()
         vT = problem.terminal_value().numpy()
         b = cn[N] + _rows_times(chain.Pi[N], vT, problem.terminal.numpy())
-        sol = chain.exit_solve(N, b, visit_source=mu0[N] if visitation else None)
+        x0 = None if v0 is None or not bool(torch.isfinite(v0).all()) else v0.numpy()[N]
+        sol = chain.exit_solve(N, b, visit_source=mu0[N] if visitation else None, x0=x0)
         v = vT.copy()
         v[N] = sol.x
         mu = np.zeros(n)
@@ -145,9 +149,9 @@ class _Chain:
         return _ExitSystem(self, unknowns, gamma)
 
     def exit_solve(self, unknowns: np.ndarray, b: np.ndarray, visit_source: np.ndarray | None = None,
-                   gamma: float = 1.0) -> "_ExitSolution":
+                   gamma: float = 1.0, x0: np.ndarray | None = None) -> "_ExitSolution":
         system = self.exit_system(unknowns, gamma)
-        x = system.values(b)
+        x = system.values(b, x0=x0)
         visits = None if visit_source is None else system.visits(visit_source)
         return _ExitSolution(x, visits, system.improper, system.method)
 
@@ -240,12 +244,20 @@ class _ExitSystem:
         self.bad = ~np.isfinite(jumps) | (jumps > MAX_JUMPS) | (jumps < 1.0 - 1e-9)
         self.method = "sparse+inf"
 
-    def _solve(self, rhs: np.ndarray, transpose: bool) -> np.ndarray:
+    def _solve(self, rhs: np.ndarray, transpose: bool, x0: np.ndarray | None = None) -> np.ndarray:
+        if self._trusted is None and not transpose and self.gamma >= 1.0 and rhs.size and rhs.min() > 0:
+            # x = (I − P̂)⁻¹ b̂ ≥ min(b̂)·(I − P̂)⁻¹1: the answer bounds the expected jumps itself,
+            # which saves the separate conditioning solve
+            x = self._sparse_solve(rhs, transpose, x0)
+            if x is not None and self.sparse.backward_error <= VERIFY_TOL and x.min() >= rhs.min() * (1 - 1e-9) \
+                    and x.max() / rhs.min() <= MAX_JUMPS:
+                self._trusted = True
+                return x
         self._check_conditioning()
         if self._gth is not None:
             return gth_solve(*self._gth, rhs, transpose=transpose)
         try:
-            x = self.sparse.solve(rhs, transpose=transpose)
+            x = self.sparse.solve(rhs, transpose=transpose, x0=x0)
         except SingularSystemError:
             x = np.full_like(rhs, np.nan)
         good = ~self.bad
@@ -257,15 +269,22 @@ class _ExitSystem:
                                  f"check (componentwise backward error {self.sparse.backward_error:.2e})")
         return x
 
+    def _sparse_solve(self, rhs, transpose, x0):
+        try:
+            x = self.sparse.solve(rhs, transpose=transpose, x0=x0)
+        except SingularSystemError:
+            return None
+        return x if np.all(np.isfinite(x)) else None
+
     # ------------------------------------------------------------------ answers
-    def values(self, b: np.ndarray) -> np.ndarray:
+    def values(self, b: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
         """x over the unknowns (+inf where the policy may never exit)."""
         if self.trapped.any() and not np.all(b[self.trapped] > 0):
             bad = int(self.unknowns[np.flatnonzero(self.trapped & ~(b > 0))[0]])
             raise NumericalError(f"the policy never exits from state {bad}, whose cost is not positive: "
                                  "its value is undefined")
         bk = b[self.keep] / self.Dk
-        xk = self._solve(bk, transpose=False)
+        xk = self._solve(bk, transpose=False, x0=None if x0 is None else x0[self.keep])
         good = ~self.bad
         if self._gth is None and np.all(b >= 0) and not np.all(xk[good] >= bk[good] * (1 - 1e-9)):
             # non-negative data forces x ≥ b̂ (x = b̂ + P̂x, x ≥ 0): a violation is a wrong solve

@@ -8,6 +8,8 @@ shifted relatives). Two backends:
   stable for M-matrices and, unlike row pivoting, keeps the *componentwise* accuracy that
   solutions spanning hundreds of orders of magnitude (z = e^{−v}) need. Each solve is
   followed by iterative refinement until the componentwise backward error is at rounding.
+* ``krylov``: BiCGSTAB without preconditioner, for systems that are strongly diagonally
+  dominant already (discounted: every row's exit rate is at least 1 − γ).
 * ``amg``: classical (Ruge–Stüben) algebraic multigrid from pyamg as the preconditioner of a
   Krylov method, for large systems where the LU fills in (2-D stencils at 10⁶ states). It
   warm-starts from ``x0`` (the previous Newton iterate's value) and is accepted only when
@@ -23,9 +25,13 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
-DIRECT_MAX_N = 200_000     # above this many unknowns "auto" uses AMG first
+DIRECT_MAX_N = 200_000     # above this many unknowns "auto" uses AMG before the LU
+KRYLOV_MIN_N = 2_000       # above this, "auto" tries a short Krylov run first
+KRYLOV_MAXITER = 150
+ITERATIVE_ACCEPT = 1e-12   # componentwise backward error an iterative answer must reach
 REFINE_STEPS = 4
 ROUNDING = 1e-14           # componentwise backward error counted as rounding
+UNDERFLOW = 1e-290         # componentwise checks stop where doubles lose digits (2.2e-308 · 1e18)
 AMG_TOL = 1e-13            # AMG's acceptance: ‖b − Ax‖∞ ≤ AMG_TOL · max(‖b‖∞, ‖|A||x|‖∞)
 
 
@@ -37,12 +43,21 @@ class SparseSystem:
     def __init__(self, A: sp.spmatrix, method: str = "auto"):
         self.A = sp.csr_matrix(A)
         self.n = self.A.shape[0]
-        self.method = ("direct" if self.n <= DIRECT_MAX_N else "amg") if method == "auto" else method
-        if self.method not in ("direct", "amg"):
+        if method not in ("auto", "direct", "amg", "krylov"):
             raise ValueError(f"unknown linear solver {method!r}")
+        # "auto": small systems go straight to the LU; larger ones try a short Krylov run
+        # first (expanders and discounted systems converge in tens of iterations, where the LU
+        # fills in), then AMG above DIRECT_MAX_N, and the LU last
+        if method == "auto":
+            self.backends = ["direct"] if self.n <= KRYLOV_MIN_N else \
+                ["krylov", "direct"] if self.n <= DIRECT_MAX_N else ["krylov", "amg", "direct"]
+        else:
+            self.backends = [method] if method == "direct" else [method, "direct"]
+        self.method = self.backends[0]
         self._lu = None
         self._amg: dict[bool, object] = {}
         self._absA = None
+        self._krylov_failed = False
         self.backward_error = 0.0
         self.used = self.method
 
@@ -70,10 +85,10 @@ class SparseSystem:
             self._absA = abs(self.A)
         absA = self._absA.T if transpose else self._absA
         r = np.abs(b - A @ x)
-        denom = absA @ np.abs(x) + np.abs(b)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            w = np.where(denom > 0, r / np.where(denom > 0, denom, 1.0), np.where(r > 0, np.inf, 0.0))
-        return float(w.max()) if w.size else 0.0
+        # below UNDERFLOW the terms have lost relative precision to the floating-point format
+        # itself (solutions spanning hundreds of orders of magnitude reach it): not a solve error
+        denom = np.maximum(absA @ np.abs(x) + np.abs(b), UNDERFLOW)
+        return float((r / denom).max()) if r.size else 0.0
 
     # ------------------------------------------------------------------ solve
     def solve(self, b: np.ndarray, transpose: bool = False, x0: np.ndarray | None = None) -> np.ndarray:
@@ -81,11 +96,17 @@ class SparseSystem:
         if self.n == 0:
             self.backward_error = 0.0
             return b.copy()
-        if self.method == "amg":
-            x = self._solve_amg(b, transpose, x0)
+        for backend in self.backends:
+            if backend == "direct":
+                break
+            if backend == "krylov" and self._krylov_failed:
+                continue   # it did not converge on this matrix before: do not pay for it again
+            x = self._solve_iterative(b, transpose, x0, backend)
             if x is not None:
-                self.used = "amg"
+                self.used = backend
                 return x
+            if backend == "krylov":
+                self._krylov_failed = True
         self.used = "direct"
         return self._solve_direct(b, transpose)
 
@@ -105,9 +126,18 @@ class SparseSystem:
         self.backward_error = self.residual_check(x, b, transpose) if np.all(np.isfinite(x)) else np.inf
         return x
 
-    def _solve_amg(self, b: np.ndarray, transpose: bool, x0: np.ndarray | None) -> np.ndarray | None:
-        ml = self._hierarchy(transpose)
+    def _solve_iterative(self, b: np.ndarray, transpose: bool, x0: np.ndarray | None,
+                         backend: str) -> np.ndarray | None:
         A = self.A.T.tocsr() if transpose else self.A
+        if backend == "krylov":   # the jump-chain systems have unit diagonals: no preconditioner
+            class _Plain:
+                @staticmethod
+                def solve(b, x0=None, tol=1e-14, maxiter=200, accel="bicgstab"):
+                    solver = spl.bicgstab if accel == "bicgstab" else spl.gmres
+                    return solver(A, b, x0=x0, rtol=tol, atol=0.0, maxiter=KRYLOV_MAXITER)[0]
+            ml = _Plain()
+        else:
+            ml = self._hierarchy(transpose)
         if self._absA is None:
             self._absA = abs(self.A)
         absA = self._absA.T if transpose else self._absA
@@ -118,8 +148,10 @@ class SparseSystem:
             # normwise in the max norm, against the size of the terms that cancel
             scale = max(float(np.abs(b).max()), float((absA @ np.abs(x)).max()), 1e-300)
             if np.all(np.isfinite(x)) and np.abs(b - A @ x).max() <= AMG_TOL * scale:
+                # normwise is not enough for solutions spanning orders of magnitude
                 self.backward_error = self.residual_check(x, b, transpose)
-                return x
+                if self.backward_error <= ITERATIVE_ACCEPT:
+                    return x
             if not np.all(np.isfinite(x)):
                 x = None
         return None

@@ -29,7 +29,7 @@ from scipy.sparse import csgraph
 from ..problems.successors import segment_logsumexp
 from ..problems.tabular import TabularProblem
 from .evaluation import NumericalError, evaluate_policy
-from .linalg import SingularSystemError, SparseSystem
+from .linalg import DIRECT_MAX_N, SingularSystemError, SparseSystem
 
 Z_MIN = 1e-250  # below this z-space solutions lose their digits to underflow
 
@@ -74,7 +74,7 @@ def bellman_residual(problem: TabularProblem, v: torch.Tensor, formulation: str,
 
 
 def solve(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
-          tol: float = 1e-12, max_newton: int = 100) -> Solution:
+          tol: float = 1e-12, max_newton: int = 100, method: str = "auto") -> Solution:
     """The optimal value, policy and objective of an LMDP (see module docstring).
 
     The answer is verified: the Bellman residual of the returned v (the one reported in
@@ -87,10 +87,21 @@ def solve(problem: TabularProblem, formulation: str, gamma: float | None = None,
         raise ValueError("solve() is for LMDP costs; use exact.nmdp.solve for NMDPs")
     if formulation not in ("fe", "ih", "ihd"):
         raise ValueError(f"unknown formulation {formulation!r}")
-    starts = {"fe": [lambda: _fe_z(problem)], "ih": [lambda: _ih_z(problem)],
-              "ihd": [lambda: (problem.q.clone(), "newton")]}[formulation]
-    starts.append(lambda: (_passive_value(problem, formulation, gamma), "passive"))
+    if method not in ("auto", "direct", "sweep"):
+        raise ValueError(f"unknown method {method!r} (auto, direct, sweep)")
     best, failures = None, []
+    if method == "sweep" or (method == "auto" and problem.n > SWEEP_MIN_N):
+        sol = _sweep(problem, formulation, gamma, tol)
+        if _verified(sol):
+            return sol
+        failures.append(f"{sol.method}: residual {sol.residual:.3g} after {sol.iterations} sweeps")
+        best = sol
+    if problem.n <= DIRECT_MAX_N:
+        starts = {"fe": [lambda: _fe_z(problem)], "ih": [lambda: _ih_z(problem)],
+                  "ihd": [lambda: (problem.q.clone(), "newton")]}[formulation]
+    else:   # no sparse LU at this size: Newton (AMG / Krylov solves) from the best iterate so far
+        starts = [lambda: (best.v.clone(), "sweep")] if best is not None else []
+    starts.append(lambda: (_passive_value(problem, formulation, gamma), "passive"))
     for start in starts:
         try:
             with np.errstate(all="ignore"):
@@ -115,6 +126,36 @@ def solve(problem: TabularProblem, formulation: str, gamma: float | None = None,
         failures.append(f"value iteration: residual {sol.residual:.3g} after {sol.iterations} sweeps")
     raise NumericalError(f"lmdp.solve({formulation}) could not verify any answer on {problem.name} "
                          f"({problem.n} states): " + "; ".join(failures))
+
+
+# Above this, ordered Gauss–Seidel sweeps come first (exact/sweeping.py): a sparse LU fills in
+# badly on wide stencils and on expanders (measured: 140 s for a 10⁴-state random graph with
+# 6 successors per state, where 20 sweeps take 0.1 s).
+SWEEP_MIN_N = 2_000
+
+
+def _sweep(problem, formulation, gamma, tol) -> "Solution":
+    from .sweeping import sweep_solve
+    g = gbar(formulation, gamma)
+    # cheapest-path costs to the exits (IHD, IH: to the cheapest states) order the sweeps
+    targets = problem.terminal.numpy() if formulation == "fe" else (problem.q == problem.q.min()).numpy()
+    path = _path_value(problem, targets).numpy()
+    v0 = problem.q.numpy() if formulation == "ihd" else path
+    v, rho, sweeps = sweep_solve(problem, formulation, gamma, v0, tol=tol, rank=path)
+    vt = torch.from_numpy(v)
+    res = bellman_residual(problem, vt, formulation, gamma, rho if formulation == "ih" else None).abs().max().item() \
+        if np.all(np.isfinite(v)) else math.inf
+    log_pi = tilted_log_pi(problem, g * vt)
+    if formulation == "ih":
+        objective = rho
+        if math.isfinite(res) and problem.n <= DIRECT_MAX_N:
+            # μ*·v = 0 from the optimal policy's stationary distribution; above DIRECT_MAX_N
+            # that costs more than the sweeps, and v keeps v(x_ref) = 0 at the cheapest state
+            vt = vt - float(evaluate_policy(problem, log_pi, "ih").mu @ vt)
+    else:
+        objective = float(problem.mu0 @ vt)
+    return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=res, iterations=sweeps,
+                    method="sweep", rho=objective if formulation == "ih" else None)
 
 
 ACCEPT = 1e-9                 # verified: max|Bellman residual| ≤ ACCEPT · max(1, max|v|)
@@ -311,7 +352,7 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         # improved for 3 steps (far from it, Newton may well raise the residual for a while)
         if res <= tol * scale or (stalled >= 3 and best[0] <= 1e-6 * scale):
             break
-        ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma, visitation=False)
+        ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma, visitation=False, v0=v)
         if not bool(torch.isfinite(ev.v).all()):
             raise NumericalError(f"{method}: a Newton iterate's policy never exits from "
                                  f"{int((~torch.isfinite(ev.v)).sum())} states")

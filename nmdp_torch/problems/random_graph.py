@@ -20,14 +20,16 @@ def random_graph(n: int = 100, degree: int = 4, *, seed: int = 0, num_terminal: 
     dst = np.concatenate([np.arange(n)[:, None], ((np.arange(n) + 1) % n)[:, None],
                           rng.integers(0, n, size=(n, degree))], axis=1).ravel()
     w = rng.uniform(0.2, 1.0, size=src.size)
-    P = sp.csr_matrix((w, (src, dst)), shape=(n, n))  # duplicates are summed
     terminal = np.zeros(n, dtype=bool)
     if formulation == "fe":
         terminal[rng.choice(n, size=min(num_terminal, n - 1), replace=False)] = True
-        P = P.tolil()
-        for t in np.flatnonzero(terminal):
-            P.rows[t], P.data[t] = [int(t)], [1.0]
-        P = P.tocsr()
+        # terminal rows become absorbing (kept vectorised: this builds 10⁷-state graphs)
+        keep = ~terminal[src]
+        t = np.flatnonzero(terminal)
+        src = np.concatenate([src[keep], t])
+        dst = np.concatenate([dst[keep], t])
+        w = np.concatenate([w[keep], np.ones(t.size)])
+    P = sp.csr_matrix((w, (src, dst)), shape=(n, n))  # duplicates are summed
     P = sp.diags(1.0 / np.asarray(P.sum(axis=1)).ravel()) @ P
     q = rng.uniform(cost_low, cost_high, size=n)
     q[terminal] = terminal_cost

@@ -1,0 +1,330 @@
+"""Exact optimal solutions of tabular LMDPs (MATH.md §2).
+
+With z = exp(−v) and G[z](x) = Σ_{x'} P0(x'|x) z(x'):
+
+* FE:  z_N = exp(−q_N) (P0_NN z_N + P0_N𝒯 exp(−q_𝒯)), one sparse linear solve.
+* IH:  λ z = diag(exp(−q)) P0 z, the principal eigenvector; average cost c* = −log λ.
+* IHD: z = exp(−q) ⊙ P0 z^γ, i.e. v = q − log G[exp(−γ v)], solved in log space.
+
+The optimal policy is u*(x'|x) ∝ P0(x'|x) exp(−ḡ v*(x')) (ḡ = γ for IHD, 1 otherwise).
+
+On large problems z underflows (v of a few hundred nats is e^{-700}), so every
+formulation also has a log-space Newton solver, *soft policy iteration*: evaluate the
+current tilted policy exactly (a sparse linear solve in v, no exponentials), re-tilt P0 by
+exp(−ḡ v), repeat. It is Newton's method on the log-space Bellman equation and converges
+in a handful of iterations. ``solve`` uses the z-space form where z is representable and
+polishes with Newton steps until the Bellman residual is below ``tol``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.sparse import csgraph
+
+from nmdp_torch.problems.successors import segment_logsumexp
+from nmdp_torch.problems.tabular import TabularProblem
+from .evaluation import evaluate_policy
+from .linalg import SparseSystem
+
+Z_MIN = 1e-250  # below this z-space solutions lose their digits to underflow
+
+
+@dataclass
+class Solution:
+    v: torch.Tensor           # (n,) optimal value (IH: differential value with μ*·v = 0)
+    tilt: torch.Tensor        # (n,) f* = ḡ v*, the optimal tilt (up to a constant)
+    objective: float          # J* (FE/IHD: Σ μ0 v*, IH: c*)
+    log_pi: torch.Tensor      # (nnz,) the optimal policy on P0's edges
+    residual: float           # max |Bellman residual| (log space)
+    iterations: int           # Newton (soft policy iteration) steps taken
+    method: str
+    rho: float | None = None  # IH: c*
+
+
+def gbar(formulation: str, gamma: float | None) -> float:
+    return float(gamma) if formulation == "ihd" else 1.0
+
+
+def tilted_log_pi(problem: TabularProblem, f: torch.Tensor) -> torch.Tensor:
+    """log Π(x'|x) of Π ∝ P0 exp(−f(x')) on every edge (logsumexp per row)."""
+    logits = problem.log_p0 - f[problem.indices]
+    return logits - segment_logsumexp(logits, problem.edge_row, problem.n)[problem.edge_row]
+
+
+def bellman_residual(problem: TabularProblem, v: torch.Tensor, formulation: str,
+                     gamma: float | None = None, rho: float | None = None) -> torch.Tensor:
+    """Residual of the log-space Bellman equation at every relevant state.
+
+    FE (non-terminal x): v − q + log G[e^{−v}];  IHD: v − q + log G[e^{−γv}];
+    IH: v + c* − q + log G[e^{−v}].
+    """
+    g = gbar(formulation, gamma)
+    logG = segment_logsumexp(problem.log_p0 - g * v[problem.indices], problem.edge_row, problem.n)
+    r = v - problem.q + logG
+    if formulation == "ih":
+        r = r + rho
+    if formulation == "fe":
+        r = r[problem.nonterminal]
+    return r
+
+
+def solve(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
+          tol: float = 1e-12, max_newton: int = 100) -> Solution:
+    """The optimal value, policy and objective of an LMDP (see module docstring)."""
+    if problem.cost_type != "lmdp":
+        raise ValueError("solve() is for LMDP costs; use exact.nmdp.solve for NMDPs")
+    if formulation == "fe":
+        v, method = _fe_z(problem)
+    elif formulation == "ih":
+        v, method = _ih_z(problem)
+    elif formulation == "ihd":
+        v, method = problem.q.clone(), "newton"
+    else:
+        raise ValueError(f"unknown formulation {formulation!r}")
+    return _newton(problem, formulation, gamma, v, tol, max_newton, method)
+
+
+def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
+    """First exit in z space: one sparse linear solve, kept representable by scaling.
+
+    z = e^{−v} spans e^{−(thousands)} on large problems and underflows. Writing z = e^{−s} y
+    with a guess s ≈ v is a diagonal similarity of the same linear system,
+        (I − diag(e^{s−q}) P0_NN diag(e^{−s})) y_N = e^{s−q} ⊙ (P0_N𝒯 e^{−q_𝒯}),
+    whose entries e^{s_i − q_i − s_j} P0_ij stay O(1) when neighbouring guesses are close, and
+    whose solution y = e^{s−v} stays representable when s is within a few hundred nats of v
+    (the LU keeps diagonal pivots, so tiny components keep their relative accuracy).
+    Guesses tried: s = 0 (the plain z solve); the cheapest deterministic path costs scaled to
+    match v where the plain solve was representable; then log-space Newton iterates.
+    """
+    zero = torch.zeros_like(problem.q)
+    v, partial = _fe_scaled_solve(problem, zero)
+    if v is not None:
+        return v, "z-linear-solve"
+    # Where z was representable (near the exits) v is exact; fit the path costs to it there,
+    # v ≈ α · path, and use α · path as the guess everywhere.
+    path = _path_value(problem, problem.terminal.numpy())
+    ok = torch.isfinite(partial) & (path > 1.0) & ~problem.terminal
+    alpha = float((partial[ok] * path[ok]).sum() / (path[ok] ** 2).sum()) if bool(ok.any()) else 1.0
+    guess = alpha * path
+    for newton_steps in range(8):
+        v, _ = _fe_scaled_solve(problem, guess)
+        if v is not None:
+            return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "")
+        guess = evaluate_policy(problem, tilted_log_pi(problem, guess), "fe", visitation=False).v
+    return guess, "newton"
+
+
+def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """v from the scaled z system with guess ``s`` (see :func:`_fe_z`): (v, v) if y stayed
+    representable, else (None, v with NaN where y did not)."""
+    N = problem.nonterminal.numpy()
+    T = np.flatnonzero(problem.terminal.numpy())
+    P = problem.scipy_P0()
+    q, sv = problem.q.numpy(), s.numpy()
+    PN = P[N]
+    PNN = PN[:, N].tocoo()
+    sN, qN = sv[N], q[N]
+    v = problem.q.clone()
+    with np.errstate(over="ignore", under="ignore"):
+        scaled = PNN.data * np.exp(sN[PNN.row] - qN[PNN.row] - sN[PNN.col])
+        PNT = PN[:, T].tocoo()
+        b = np.zeros(N.size)
+        np.add.at(b, PNT.row, PNT.data * np.exp(sN[PNT.row] - qN[PNT.row] - q[T][PNT.col]))
+    if not (np.all(np.isfinite(scaled)) and np.all(np.isfinite(b))):
+        v[torch.from_numpy(N)] = float("nan")
+        return None, v
+    A = sp.identity(N.size, format="csr") - sp.csr_matrix((scaled, (PNN.row, PNN.col)), shape=(N.size, N.size))
+    y = SparseSystem(A).solve(b)
+    good = np.isfinite(y) & (y > Z_MIN) & (y < 1.0 / Z_MIN)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vN = np.where(good, sN - np.log(np.where(good, y, 1.0)), np.nan)
+    v[torch.from_numpy(N)] = torch.from_numpy(vN)
+    return (v if good.all() else None), v
+
+
+def _ih_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
+    """Average cost in z space: the principal eigenvector of G = diag(e^{−q}) P0, by inverse
+    iteration, kept representable by the same diagonal scaling as :func:`_fe_z` (the
+    eigenvector of diag(e^{s}) G diag(e^{−s}) is y = e^{s} z, same eigenvalue)."""
+    zero = torch.zeros_like(problem.q)
+    # A few iterations settle the large components; if the rest underflow or are still
+    # moving, fit the scaling to what settled.
+    v, partial, sigma = _ih_scaled_eigenvector(problem, zero, max_iterations=15)
+    if v is not None:
+        return v, "eigenvector"
+    q = problem.q.numpy()
+    path = _path_value(problem, q == q.min())
+    for attempt in range(3):
+        # Inverse iteration settles components from the cheapest states outward: fit the
+        # path costs to the inner half of what has settled, then retry with that scaling.
+        settled = torch.isfinite(partial) & (partial < 0.5 * float(partial[torch.isfinite(partial)].max()))
+        ok = settled & (path > 1.0)
+        alpha = float((partial[ok] * path[ok]).sum() / (path[ok] ** 2).sum()) if bool(ok.any()) else 1.0
+        v, partial, sigma = _ih_scaled_eigenvector(problem, alpha * path, sigma=sigma)
+        if v is not None:
+            return v, "scaled-eigenvector"
+    return path, "newton"
+
+
+def _ih_scaled_eigenvector(problem: TabularProblem, s: torch.Tensor, max_iterations: int = 200,
+                           sigma: float | None = None):
+    """(v, v) from the principal eigenvector of the scaled G' = diag(e^{s}) G diag(e^{−s}),
+    or (None, v with NaN where the eigenvector left the representable range) if it
+    underflows or has not converged within ``max_iterations``.
+
+    Noda's iteration: inverse iteration with the shift σ = max_i (G'y)_i / y_i, the
+    Collatz–Wielandt upper bound on the eigenvalue, so σI − G' stays a nonsingular M-matrix;
+    its diagonally pivoted LU solves accurately componentwise, so components 1e-200 below
+    the largest keep their digits, and the shifts converge quadratically. ``sigma``: a known
+    upper bound on the eigenvalue to start from (the scaling does not change it). Also
+    returns the last shift.
+    """
+    P = problem.scipy_P0().tocoo()
+    q, sv = problem.q.numpy(), s.numpy()
+    n = problem.n
+    nan = torch.full_like(problem.q, float("nan"))
+    with np.errstate(over="ignore", under="ignore"):
+        data = P.data * np.exp(sv[P.row] - q[P.row] - sv[P.col])
+    if not np.all(np.isfinite(data)):
+        return None, nan, sigma
+    G = sp.csr_matrix((data, (P.row, P.col)), shape=(n, n))
+    I = sp.identity(n, format="csr")
+    y, log_y = np.ones(n), np.zeros(n)
+    sigma = float(np.max(G @ y)) if sigma is None else sigma
+    system, system_sigma = None, None
+    for _ in range(max_iterations):
+        # Refactor only while the shift still moves appreciably: once σ is within 1e-9 of
+        # itself, inverse iteration with the slightly larger (still ≥ λ) factored shift
+        # converges at ratio (σ − λ)/(σ − λ₂) ≈ 0 anyway, and each LU costs seconds at 10⁶ states.
+        if system is None or system_sigma - sigma > 1e-9 * abs(sigma):
+            system, system_sigma = SparseSystem(sigma * I - G, method="direct"), sigma
+        x = system.solve(y)
+        if not np.all(np.isfinite(x)) or np.min(x) <= 0:
+            break     # σ hit the eigenvalue to rounding: y is as good as it gets
+        y = x / np.max(x)
+        if np.min(y) <= Z_MIN:   # underflow: this scaling cannot represent the eigenvector
+            with np.errstate(divide="ignore"):
+                vv = np.where(y > Z_MIN, sv - np.log(np.maximum(y, Z_MIN)), np.nan)
+            return None, torch.from_numpy(vv - np.nanmin(vv)), sigma
+        sigma = min(sigma, float(np.max((G @ y) / y)))
+        # The shift converges quadratically; the smallest components of y last (each
+        # iteration shrinks the other eigenvectors' share by (σ − λ)/(σ − λ₂)).
+        new_log_y = np.log(y)
+        if np.max(np.abs(new_log_y - log_y)) <= 1e-13 * max(1.0, float(np.max(np.abs(new_log_y)))):
+            break
+        log_y = new_log_y
+    else:
+        vv = sv - np.log(y)
+        return None, torch.from_numpy(vv - vv.min()), sigma
+    vv = sv - np.log(y)
+    v = torch.from_numpy(vv - vv.min())
+    return v, v, sigma
+
+
+def _passive_value(problem, formulation, gamma) -> torch.Tensor:
+    return evaluate_policy(problem, problem.log_p0, formulation, gamma).v
+
+
+def _path_value(problem: TabularProblem, targets: np.ndarray) -> torch.Tensor:
+    """A starting point for Newton where z underflows: the cost of the cheapest deterministic
+    path to ``targets``, each step x -> x' costing q(x) − log P0(x'|x) (the LMDP cost of moving
+    there with certainty, an upper bound on v*). Dijkstra on the reversed graph; needs q ≥ 0,
+    else the passive value is used."""
+    q = problem.q.numpy()
+    if q.min() < 0:
+        return problem.q.clone()
+    P = problem.scipy_P0().tocoo()
+    n = problem.n
+    w = q[P.row] - np.log(P.data) + 1e-300   # csgraph treats 0 weights as missing edges
+    keep = P.row != P.col
+    t = np.flatnonzero(targets)
+    rows = np.concatenate([P.col[keep], np.full(t.size, n)])   # reversed: x' -> x
+    cols = np.concatenate([P.row[keep], t])
+    data = np.concatenate([w[keep], np.full(t.size, 1e-300)])
+    G = sp.csr_matrix((data, (rows, cols)), shape=(n + 1, n + 1))
+    d = csgraph.dijkstra(G, directed=True, indices=n)[:n]
+    v = np.where(targets, q, d)
+    return torch.from_numpy(np.where(np.isfinite(v), v, q.max() * n))
+
+
+def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution:
+    """Soft policy iteration: Π ← P0 exp(−ḡ v) normalised, v ← exact value of Π."""
+    g = gbar(formulation, gamma)
+    scale = max(1.0, float(v.abs().max()))
+    it = 0
+    rho = None
+    if formulation == "ih":
+        rho = evaluate_policy(problem, tilted_log_pi(problem, g * v), "ih").rho
+    res = bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
+    while res > tol * scale and it < max_newton:
+        ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma, visitation=False)
+        v, rho = ev.v, ev.rho
+        it += 1
+        res = bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
+        scale = max(1.0, float(v.abs().max()))
+    log_pi = tilted_log_pi(problem, g * v)
+    ev = evaluate_policy(problem, log_pi, formulation, gamma, visitation=False)
+    if formulation == "ih":
+        v = ev.v  # normalised so that μ*·v = 0
+    method = method if it == 0 else f"{method}+newton" if method != "newton" else "newton"
+    return Solution(v=v, tilt=g * v, objective=ev.objective, log_pi=log_pi, residual=res,
+                    iterations=it, method=method, rho=ev.rho)
+
+
+def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
+                       tol: float = 1e-10, max_iterations: int = 200_000, v0: torch.Tensor | None = None,
+                       progress=None) -> Solution:
+    """The same optimum by fixed-point iteration in log space, for problems whose sparse LU
+    fills in too much (wide 2-D stencils such as the discretised pendulum):
+
+        v ← T(v) = q − log G[exp(−ḡ v)]     (FE: v = q on 𝒯;  IH: v ← T(v) − T(v)(x_ref))
+
+    T is a γ-contraction for IHD; for FE and IH the iteration is value iteration on the
+    LMDP (IH: relative value iteration, c* = T(v)(x_ref) − v(x_ref) at the fixed point). Each
+    sweep is one sparse mat-vec. Stops when the Bellman residual max|T(v) − v (− c*)| is below
+    ``tol`` × max(1, max|v|). IH returns v with v(x_ref) = 0, x_ref the cheapest state.
+    ``v0`` warm-starts (e.g. a coarser grid's solution); ``progress(it, residual)`` is called
+    every 1000 sweeps.
+    """
+    if problem.cost_type != "lmdp":
+        raise ValueError("solve_by_iteration() is for LMDP costs")
+    g = gbar(formulation, gamma)
+    P = problem.scipy_P0()
+    q = problem.q.numpy()
+    term = problem.terminal.numpy() if formulation == "fe" else np.zeros(problem.n, dtype=bool)
+    v = q.copy() if v0 is None else np.asarray(v0, dtype=np.float64).copy()
+    v[term] = q[term]
+    ref = int(np.argmin(np.where(term, np.inf, q))) if formulation == "ih" else 0
+    res, rho = np.inf, None
+
+    def T(v):
+        m = v.min()
+        return q - np.log(P @ np.exp(-g * (v - m))) + g * m
+
+    for it in range(1, max_iterations + 1):
+        tv = T(v)
+        tv[term] = q[term]
+        if formulation == "ih":
+            rho = float(tv[ref] - v[ref])
+            tv -= tv[ref]
+            r = np.abs(tv - v).max()
+        else:
+            r = np.abs(tv - v).max()
+        v = tv
+        scale = max(1.0, float(np.abs(v).max()))
+        if progress is not None and it % 1000 == 0:
+            progress(it, r / scale)
+        if r <= tol * scale:
+            res = r
+            break
+    else:
+        res = r
+    vt = torch.from_numpy(v)
+    log_pi = tilted_log_pi(problem, g * vt)
+    objective = rho if formulation == "ih" else float(problem.mu0 @ vt)
+    return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=float(res),
+                    iterations=it, method="value-iteration", rho=rho)
