@@ -25,7 +25,7 @@ def user_errors():
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    except NonFiniteError as e:
+    except (NonFiniteError, distributed.OutOfSyncError) as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
 

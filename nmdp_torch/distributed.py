@@ -68,13 +68,41 @@ def barrier() -> None:
         dist.barrier()
 
 
-def check_in_sync(tensors: list[torch.Tensor], what: str = "parameters") -> None:
-    """Raise if the workers' copies of ``tensors`` differ (data parallelism must keep them equal)."""
+def all_gather_cat(t: torch.Tensor) -> torch.Tensor:
+    """Every rank's ``t`` (same shape on each) concatenated along dim 0 in rank order; ``t`` itself
+    when not distributed. For estimators that need the pooled batch (a baseline, PI² weights)."""
     if not active():
+        return t
+    parts = [torch.empty_like(t) for _ in range(dist.get_world_size())]
+    dist.all_gather(parts, t.contiguous())
+    return torch.cat(parts, 0)
+
+
+class OutOfSyncError(RuntimeError):
+    """Data-parallel workers hold different parameters: a step was not reduced across ranks."""
+
+
+def fingerprint(t: torch.Tensor) -> torch.Tensor:
+    """An exact int64 checksum of ``t``'s values and positions (any bit changed changes it
+    with overwhelming probability), so ranks compare a number, not the whole tensor."""
+    bits = t.detach().reshape(-1).to(torch.float64).view(torch.int64)
+    pos = torch.arange(1, bits.numel() + 1, dtype=torch.int64) * -7046029254386353131  # golden-ratio mix
+    return ((bits ^ (bits >> 29)) * (pos | 1)).sum().reshape(1)   # int64 arithmetic wraps: fine
+
+
+def check_in_sync(named: list[tuple[str, torch.Tensor]], iteration: int | None = None) -> None:
+    """Raise :class:`OutOfSyncError` naming the first parameter whose copies differ across ranks.
+
+    Cheap enough for every iteration: two all-reduces of one int64 per parameter tensor."""
+    if not active() or not named:
         return
-    for t in tensors:
-        hi, lo = t.detach().clone(), t.detach().clone()
-        dist.all_reduce(hi, op=dist.ReduceOp.MAX)
-        dist.all_reduce(lo, op=dist.ReduceOp.MIN)
-        if not torch.equal(hi, lo):
-            raise RuntimeError(f"torchrun workers disagree on their {what}: data-parallel steps diverged")
+    fp = torch.cat([fingerprint(t) for _, t in named])
+    hi, lo = fp.clone(), fp.clone()
+    dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+    dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+    bad = (hi != lo).nonzero().flatten().tolist()
+    if bad:
+        where = f"after iteration {iteration}" if iteration is not None else "at the end"
+        raise OutOfSyncError(f"torchrun workers disagree on parameter {named[bad[0]][0]!r} {where} "
+                             f"(rank {dist.get_rank()} of {dist.get_world_size()}): the data-parallel "
+                             f"step was not the same on every rank")

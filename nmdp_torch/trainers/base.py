@@ -69,6 +69,10 @@ class Trainer:
         """Parameters checked for NaN after every step."""
         return []
 
+    def named_parameters(self) -> list[tuple[str, torch.Tensor]]:
+        """Parameters with names, for the per-iteration data-parallel agreement check."""
+        return [(f"parameter {i}", p) for i, p in enumerate(self.parameters())]
+
     def should_stop(self, scalars: dict[str, float]) -> bool:
         return False
 
@@ -113,6 +117,8 @@ class Trainer:
                 scalars = self.train_step(it)
                 self._check_finite(it, scalars)
                 self.iteration = it + 1
+                # every rank must have taken the same step: stop at the first one that did not
+                distributed.check_in_sync(self.named_parameters(), self.iteration)
                 scalars = {**scalars, "samples": float(self.samples),
                            "wall_time_s": self.wall_time_s + self._elapsed()}
                 logger.log(scalars, self.iteration, total)
@@ -121,7 +127,6 @@ class Trainer:
                     self.save()
                 if stop:
                     break
-            distributed.check_in_sync(self.parameters())
             self.save()
             metrics = {**self.final_metrics(), "iterations": self.iteration,
                        "samples": self.samples * self.world_size,

@@ -193,6 +193,9 @@ class CandidateActorCriticTrainer(Trainer):
     def parameters(self) -> list[torch.Tensor]:
         return self.params
 
+    def named_parameters(self) -> list[tuple[str, torch.Tensor]]:
+        return [(f"policy.{n}", p) for n, p in self.policy.named_parameters()]
+
     def state_dict(self) -> dict[str, Any]:
         return {"policy": self.policy.state_dict(), "critic": self.critic.state_dict(),
                 "optimizer": self.optimizer.state_dict() if self.optimizer else {},

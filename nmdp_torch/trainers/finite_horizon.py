@@ -85,6 +85,9 @@ class FiniteHorizonTrainer(Trainer):
     def parameters(self) -> list[torch.Tensor]:
         return [self.policy.theta]
 
+    def named_parameters(self) -> list[tuple[str, torch.Tensor]]:
+        return [("policy.theta", self.policy.theta)]
+
     def current_noiseless_cost(self) -> float:
         return float(self.problem.noiseless_costs(self.policy.command_fn())[0])
 
@@ -136,8 +139,12 @@ class FiniteHorizonTrainer(Trainer):
         log_prob = self.problem.log_prob(u_c, batch.torque)
         g = self.theorem1_gradient(rows, log_prob, batch, retain_graph=True)
         scores = torch.autograd.grad(log_prob.sum(), rows)[0]            # (k, P) ∇log Π(X_k)
-        step, lam = theorem2_gauss_newton_step(scores, batch.cost, g, float(self.cfg.algo.damping))
-        return -step, {"damping": lam}
+        # under torchrun: H and g of the pooled batch (every rank's scores, k × P each, are
+        # small), so each rank solves the same system and gets the same step
+        distributed.all_reduce_mean([g])
+        scores, costs = distributed.all_gather_cat(scores), distributed.all_gather_cat(batch.cost)
+        step, lam = theorem2_gauss_newton_step(scores, costs, g, float(self.cfg.algo.damping))
+        return -step, {"damping": lam, "pooled": True}
 
     def pi2_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
         """PI²: paper form Var(ε) Σ_k w_k ∇logΠ(X_k) (Theorem 3/4), or the reference form."""
@@ -145,10 +152,11 @@ class FiniteHorizonTrainer(Trainer):
         if value(a.form) == "paper":
             rows, u_c = self.commands(batch)
             scores = torch.autograd.grad(self.problem.log_prob(u_c, batch.torque).sum(), rows)[0]
-            S = batch.cost
+            # the softmax weights and λ are over the pooled batch under torchrun (as one process would)
+            scores, S = distributed.all_gather_cat(scores), distributed.all_gather_cat(batch.cost)
             lam = float(a.lam) if a.lam is not None else max(float(S.max() - S.min()), 1e-12) / float(a.h)
             d = theorem4_pi2_paper_direction(scores, S, lam, self.problem.noise_std ** 2)
-            return d, {"temperature": lam}
+            return d, {"temperature": lam, "pooled": True}
         T = batch.torque.shape[1]
         t = torch.arange(T).expand_as(batch.torque)
         with torch.no_grad():
@@ -193,10 +201,13 @@ class FiniteHorizonTrainer(Trainer):
             current, used = self.noiseless_cost, n * T
         else:
             m = int(a.ls_rollouts)
-            noise = self.problem.sample_noise(generator(self.cfg.seed, "linesearch", self.rank, iteration), m)
+            noise = self.line_search_noise(iteration)
             params = torch.cat([theta.unsqueeze(0), candidates]).repeat_interleave(m, 0)
             traj = self.problem.rollout(self.policy.command_fn(params), noise.repeat(n + 1, 1))
             mean = self.problem.cost(traj).view(n + 1, m).mean(1)
+            # each rank scored the candidates on its own noise: pool the means (W·m rollouts),
+            # so every rank picks the same step
+            distributed.all_reduce_mean([mean])
             current, costs, used = float(mean[0]), mean[1:], (n + 1) * m * T
         best = int(torch.argmin(costs))
         if float(costs[best]) < current:
@@ -209,12 +220,18 @@ class FiniteHorizonTrainer(Trainer):
         self.step_size /= float(a.ls_factor)   # nothing improved: search a notch shorter next time
         return 0.0, used
 
+    def line_search_noise(self, iteration: int) -> torch.Tensor:
+        """The CRN line search's noise, ls_rollouts draws seeded by (seed, rank, iteration)."""
+        gen = generator(self.cfg.seed, "linesearch", self.rank, iteration)
+        return self.problem.sample_noise(gen, int(self.cfg.algo.ls_rollouts))
+
     def train_step(self, iteration: int) -> dict[str, float]:
         t0 = time.perf_counter()
         batch = self.collect(iteration)
         direction, info = self.direction_fn(batch)
         direction = direction.detach()
-        distributed.all_reduce_mean([direction])
+        if not info.pop("pooled", False):     # a mean over rollouts: the mean of the ranks' means
+            distributed.all_reduce_mean([direction])
         steps = batch.torque.numel()
         if value(self.cfg.algo.linesearch) != "none":
             step, used = self.line_search(direction, iteration)
@@ -226,7 +243,7 @@ class FiniteHorizonTrainer(Trainer):
         if value(self.cfg.algo.linesearch) != "noiseless":
             self.noiseless_cost = self.current_noiseless_cost()  # the figure of merit (not used to learn)
         self.samples += steps
-        self.noisy_cost = float(batch.cost.mean())
+        self.noisy_cost = distributed.all_reduce_mean_scalar(float(batch.cost.mean()))
         elapsed = time.perf_counter() - t0
         return {"noiseless_cost": self.noiseless_cost, "noisy_cost": self.noisy_cost,
                 "grad_norm": float(direction.norm()), "step_size": step,

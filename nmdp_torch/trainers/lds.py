@@ -68,6 +68,9 @@ class LDSTrainer(Trainer):
     def parameters(self) -> list[torch.Tensor]:
         return [self.policy.values]
 
+    def named_parameters(self) -> list[tuple[str, torch.Tensor]]:
+        return [("policy.gains", self.policy.values)]
+
     def gap_scalars(self, cost: float) -> dict[str, float]:
         out = {}
         if self.optimum is not None:

@@ -22,6 +22,7 @@ from omegaconf import DictConfig
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from .. import distributed
 from ..errors import ConfigError
 from ..exact.pendulum_dp import load_reference
 from ..policies.rbf import build_pendulum_policy
@@ -116,6 +117,9 @@ class PPOTrainer(Trainer):
     def parameters(self) -> list[torch.Tensor]:
         return list(self.loss.parameters())
 
+    def named_parameters(self) -> list[tuple[str, torch.Tensor]]:
+        return list(self.loss.named_parameters())
+
     def train_step(self, iteration: int) -> dict[str, float]:
         a = self.cfg.algo
         t0 = time.perf_counter()
@@ -124,7 +128,7 @@ class PPOTrainer(Trainer):
         data = next(self._batches)
         steps = data.numel()
         self.samples += steps
-        self.noisy_cost = float(-data["next", "reward"].sum(-2).mean())
+        self.noisy_cost = distributed.all_reduce_mean_scalar(float(-data["next", "reward"].sum(-2).mean()))
         with torch.no_grad():
             self.advantage(data)
         flat = data.reshape(-1)
@@ -138,6 +142,8 @@ class PPOTrainer(Trainer):
                     total = total + losses["loss_entropy"]
                 self.optim.zero_grad()
                 total.backward()
+                # data parallel: every rank steps with the mean of the ranks' minibatch gradients
+                distributed.all_reduce_mean([p.grad for p in self.loss.parameters() if p.grad is not None])
                 norms.append(float(torch.nn.utils.clip_grad_norm_(self.loss.parameters(), float(a.max_grad_norm))))
                 self.optim.step()
         self.collector.update_policy_weights_()
