@@ -25,4 +25,9 @@ def main(cfg):
 
 
 if __name__ == "__main__":
+    import sys
+
+    from nmdp_torch.cli import resume_argv
+
+    sys.argv = resume_argv(sys.argv)   # resume=CKPT: compose the checkpoint's run, not the default
     main()

@@ -4,34 +4,85 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import sys
 
 import torch
-from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from . import distributed
+from . import config, distributed
 from .checkpoint import load_checkpoint, write_json
 from .errors import NonFiniteError, UserError
 from .seeding import seed_everything
 
 
+#: what Hydra (and our log) put in a run folder before any work: a folder holding only these
+#: is removed when the run fails validation, so bad input leaves nothing behind
+_BOOKKEEPING = {".hydra", "train.log", "evaluate.log"}
+
+
 @contextlib.contextmanager
-def user_errors():
+def user_errors(run_dir: str | None = None):
     """Bad input ends the program with one line on stderr and exit status 2 (1 for NaN)."""
     try:
         yield
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
+        _remove_if_unused(run_dir)
         sys.exit(2)
     except (NonFiniteError, distributed.OutOfSyncError) as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
 
 
+def _remove_if_unused(run_dir: str | None) -> None:
+    if not run_dir or not os.path.isdir(run_dir) or os.path.realpath(run_dir) == os.path.realpath(os.getcwd()):
+        return
+    if set(os.listdir(run_dir)) <= _BOOKKEEPING:
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
 def _run_dir() -> str:
     return HydraConfig.get().runtime.output_dir
+
+
+_GROUPS = ("problem", "formulation", "policy", "critic", "algo")
+
+
+def _key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def resume_argv(argv: list[str]) -> list[str]:
+    """``train.py resume=CKPT [overrides]`` → the checkpoint's own overrides, then the command's.
+
+    Done before Hydra composes the config, so the resumed run is named, configured and saved
+    (``.hydra/config.yaml``) as the run it continues, not as the default config. Changing a
+    config group is refused: the checkpoint's state belongs to its groups."""
+    resume = [a for a in argv[1:] if a.startswith("resume=")]
+    if not resume or "," in resume[-1] or any(a in ("-h", "--help", "--hydra-help") for a in argv):
+        return argv
+    path = resume[-1].split("=", 1)[1]
+    if path in ("", "null"):
+        return argv
+    with user_errors():
+        ckpt = load_checkpoint(path)
+        new = [a for a in argv[1:] if not a.startswith("-") and "=" in a and not a.startswith("resume=")
+               and not _key(a).startswith("hydra.")]
+        changed = [o for o in new if _key(o) in _GROUPS]
+        if changed:
+            raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
+    mine = {_key(o) for o in new}
+    saved = [o for o in ckpt.get("overrides", []) if _key(o) not in mine]
+    return [argv[0], *saved, *argv[1:]]
+
+
+def _check_same_groups(cfg: DictConfig, saved: DictConfig) -> None:
+    changed = [f"{g}={cfg[g].name} (checkpoint: {g}={saved[g].name})" for g in _GROUPS
+               if str(config.value(cfg[g].name)) != str(config.value(saved[g].name))]
+    if changed:
+        raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
 
 
 def _setup(cfg: DictConfig) -> None:
@@ -39,44 +90,30 @@ def _setup(cfg: DictConfig) -> None:
     seed_everything(int(cfg.seed))
 
 
-def resumed_config(cfg: DictConfig) -> tuple[DictConfig, dict, list[str]]:
-    """The checkpoint's config with this command's overrides on top, composed (and so
-    type-checked) by Hydra again."""
-    ckpt = load_checkpoint(cfg.resume)
-    saved = OmegaConf.create(ckpt["config"])
-    new = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]
-    groups = {"problem", "formulation", "policy", "critic", "algo"}
-    changed = [o for o in new if o.split("=", 1)[0].lstrip("+~") in groups]
-    if changed:
-        raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
-    overrides = list(ckpt.get("overrides", [])) + new + [f"resume={cfg.resume}"]
-    try:
-        composed = compose(config_name="train", overrides=overrides)
-    except Exception:  # config files moved since the checkpoint: fall back to the saved YAML
-        composed = OmegaConf.merge(saved, OmegaConf.from_dotlist(new))
-        composed.resume = cfg.resume
-    return composed, ckpt, overrides
-
-
 def run_train(cfg: DictConfig) -> dict:
     from .trainers import build_trainer
     from .trainers.base import report
 
-    with user_errors():
+    run_dir = _run_dir()
+    with user_errors(run_dir):
         distributed.init()
         ckpt = None
-        overrides = [o for o in HydraConfig.get().overrides.task]
+        # train.py put the checkpoint's overrides first (resume_argv), so cfg is the resumed run's
+        overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]
         if cfg.resume:
-            cfg, ckpt, overrides = resumed_config(cfg)
+            ckpt = load_checkpoint(cfg.resume)
+            _check_same_groups(cfg, OmegaConf.create(ckpt["config"]))
         _setup(cfg)
-        run_dir = _run_dir()
         trainer = build_trainer(cfg, run_dir)      # builds and validates the problem
+        trainer.overrides = overrides
+        if ckpt is not None:
+            trainer.check_resumable(ckpt)
+            trainer.restore(ckpt)
+            trainer.resumed_from = str(cfg.resume)
         if distributed.is_main():
             print(f"run dir: {run_dir}", file=sys.stderr)
-        trainer.overrides = [o for o in overrides if not o.startswith("resume=")]
-        if ckpt is not None:
-            trainer.restore(ckpt)
-            print(f"resumed from {cfg.resume} at iteration {trainer.iteration}", file=sys.stderr)
+            if ckpt is not None:
+                print(f"resumed from {cfg.resume} at iteration {trainer.iteration}", file=sys.stderr)
         metrics = trainer.fit()
         report(trainer, metrics)
         return metrics
@@ -85,7 +122,7 @@ def run_train(cfg: DictConfig) -> dict:
 def run_evaluate(cfg: DictConfig) -> dict:
     from .trainers import build_trainer
 
-    with user_errors():
+    with user_errors(_run_dir()):
         ckpt = load_checkpoint(cfg.checkpoint)
         train_cfg = OmegaConf.create(ckpt["config"])
         torch.set_num_threads(max(1, int(cfg.num_threads)))

@@ -154,3 +154,48 @@ def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
     ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert ckpt["iteration"] == 3
     assert torch.isfinite(ckpt["state"]["policy"]["tilt.f"]).all()
+
+
+def _scalar_steps(tb_dir, tag="objective"):
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    steps = []
+    for f in sorted(glob.glob(os.path.join(str(tb_dir), "events.out.tfevents.*"))):
+        for ev in EventFileLoader(f).Load():
+            if ev.HasField("summary") and any(v.tag == tag for v in ev.summary.value):
+                steps.append(ev.step)
+    return steps
+
+
+def test_resume_is_named_configured_and_logged_as_the_run_it_continues(cli, tmp_path):
+    # a run that logged to iteration 8 but whose checkpoint is at 4 (as if killed after it)
+    overrides = ["formulation=ihd", "formulation.gamma=0.9", "problem.height=4", "problem.width=4"]
+    cfg = compose(*overrides, "algo.iterations=8", "checkpoint_every=4", "progress=false")
+    trainer = build_trainer(cfg, str(tmp_path / "old"))
+    trainer.overrides = overrides + ["algo.iterations=8", "checkpoint_every=4"]
+    save = trainer.save
+
+    def save_and_keep_the_first():
+        save()
+        if trainer.iteration == 4:
+            os.replace(trainer.checkpoint_path, tmp_path / "old" / "at4.pt")
+    trainer.save = save_and_keep_the_first
+    trainer.fit()
+    assert _scalar_steps(tmp_path / "old" / "tensorboard") == list(range(1, 9))
+
+    r = cli("train.py", f"resume={tmp_path / 'old' / 'at4.pt'}", "algo.iterations=10", "progress=false")
+    assert r.returncode == 0, r.stderr
+    runs = glob.glob(str(tmp_path / "outputs" / "train" / "*" / "*"))
+    assert len(runs) == 1 and os.path.basename(os.path.dirname(runs[0])) == "grid-ihd-actor_critic"
+    saved = (tmp_path / runs[0] / ".hydra" / "config.yaml").read_text()
+    assert "name: ihd" in saved and "gamma: 0.9" in saved and "height: 4" in saved
+    # one curve: the old run's steps up to the checkpoint, then this run's, none twice
+    assert _scalar_steps(os.path.join(runs[0], "tensorboard")) == list(range(1, 11))
+    assert json.loads(open(os.path.join(runs[0], "metrics.json")).read())["iterations"] == 10
+
+
+def test_resume_with_fewer_iterations_than_done_is_one_line_and_leaves_nothing(cli, tmp_path):
+    r = cli("train.py", "algo.iterations=3", "hydra.run.dir=a", "progress=false")
+    assert r.returncode == 0, r.stderr
+    line = _one_line_error(cli("train.py", f"resume={tmp_path / 'a' / 'checkpoint.pt'}", "algo.iterations=2"))
+    assert "algo.iterations gives 2 iterations" in line and "has done 3" in line
+    assert not (tmp_path / "outputs").exists() or not glob.glob(str(tmp_path / "outputs" / "*" / "*" / "*"))

@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .. import distributed
 from ..checkpoint import save_checkpoint, write_json
-from ..errors import NonFiniteError
+from ..errors import ConfigError, NonFiniteError
 from ..logger import RunLogger
 
 
@@ -47,6 +47,7 @@ class Trainer:
         self.samples = 0            # environment transitions used so far (this worker)
         self.wall_time_s = 0.0      # training time before this process (resume)
         self.overrides: list[str] = []
+        self.resumed_from: str | None = None   # the checkpoint this run continues, if any
         self.rank, self.world_size = distributed.world()
 
     # ------------------------------------------------------------ to implement
@@ -80,6 +81,9 @@ class Trainer:
     def total_iterations(self) -> int:
         return int(self.cfg.algo.iterations)
 
+    #: the config key that sets total_iterations (named in errors)
+    iterations_key = "algo.iterations"
+
     # ------------------------------------------------------------ the loop
     @property
     def checkpoint_path(self) -> str:
@@ -102,13 +106,22 @@ class Trainer:
         self.wall_time_s = float(ckpt["wall_time_s"])
         torch.set_rng_state(ckpt["torch_rng"])
 
+    def check_resumable(self, ckpt: dict[str, Any]) -> None:
+        """A resumed run must ask for at least the iterations the checkpoint has done."""
+        done = int(ckpt["iteration"])
+        if self.total_iterations < done:
+            raise ConfigError(f"{self.iterations_key} gives {self.total_iterations} iterations, but the "
+                              f"checkpoint has done {done}: ask for more to continue the run")
+
     def _elapsed(self) -> float:
         return time.perf_counter() - self._t0 if hasattr(self, "_t0") else 0.0
 
     def fit(self) -> dict[str, Any]:
         cfg = self.cfg
         logger = RunLogger(self.run_dir, enabled=self.rank == 0, log_every=cfg.log_every,
-                           progress=cfg.progress, keys=self.progress_keys)
+                           progress=cfg.progress, keys=self.progress_keys, start_step=self.iteration)
+        if self.resumed_from:
+            logger.continue_from(os.path.dirname(os.path.abspath(self.resumed_from)))
         self._t0 = time.perf_counter()
         total = self.total_iterations
         try:

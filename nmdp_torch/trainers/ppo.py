@@ -109,6 +109,8 @@ class PPOTrainer(Trainer):
         self.noiseless_cost = float(self.problem.noiseless_costs(self.policy.command_fn())[0])
         self.noisy_cost = float("nan")
 
+    iterations_key = "algo.env_steps"
+
     @property
     def total_iterations(self) -> int:
         a = self.cfg.algo
