@@ -13,6 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import config, distributed
 from .checkpoint import load_checkpoint, write_json
+from .config.validate import validate
 from .errors import NonFiniteError, UserError
 from .seeding import seed_everything
 
@@ -41,6 +42,13 @@ def _remove_if_unused(run_dir: str | None) -> None:
         return
     if set(os.listdir(run_dir)) <= _BOOKKEEPING:
         shutil.rmtree(run_dir, ignore_errors=True)
+        # and the name folders above it that held only this run (outputs/train/<name>/)
+        parent, cwd = os.path.dirname(os.path.abspath(run_dir)), os.path.realpath(os.getcwd())
+        for _ in range(3):
+            if os.path.realpath(parent) == cwd or not parent.startswith(cwd) or os.listdir(parent):
+                break
+            os.rmdir(parent)
+            parent = os.path.dirname(parent)
 
 
 def _run_dir() -> str:
@@ -96,6 +104,7 @@ def run_train(cfg: DictConfig) -> dict:
 
     run_dir = _run_dir()
     with user_errors(run_dir):
+        validate(cfg)                              # every range, before any work
         distributed.init()
         ckpt = None
         # train.py put the checkpoint's overrides first (resume_argv), so cfg is the resumed run's
@@ -123,6 +132,7 @@ def run_evaluate(cfg: DictConfig) -> dict:
     from .trainers import build_trainer
 
     with user_errors(_run_dir()):
+        validate(cfg)
         ckpt = load_checkpoint(cfg.checkpoint)
         train_cfg = OmegaConf.create(ckpt["config"])
         torch.set_num_threads(max(1, int(cfg.num_threads)))

@@ -199,3 +199,59 @@ def test_resume_with_fewer_iterations_than_done_is_one_line_and_leaves_nothing(c
     line = _one_line_error(cli("train.py", f"resume={tmp_path / 'a' / 'checkpoint.pt'}", "algo.iterations=2"))
     assert "algo.iterations gives 2 iterations" in line and "has done 3" in line
     assert not (tmp_path / "outputs").exists() or not glob.glob(str(tmp_path / "outputs" / "*" / "*" / "*"))
+
+
+def test_every_numeric_schema_field_has_a_range():
+    import dataclasses
+    import typing
+
+    from nmdp_torch.config import GROUPS, EvaluateConfig, TrainConfig
+    from nmdp_torch.config.validate import RANGES
+    numeric = (int, float, typing.Optional[int], typing.Optional[float], typing.List[int],
+               typing.Optional[typing.List[typing.List[int]]])
+    missing = []
+    schemas = [("", TrainConfig), ("", EvaluateConfig)]
+    schemas += [(f"{g}.", s if isinstance(s, type) else type(s)) for g, m in GROUPS.items() for s in m.SCHEMAS.values()]
+    for prefix, cls in schemas:
+        for f, t in typing.get_type_hints(cls).items():
+            if t in numeric and f"{prefix}{f}" not in RANGES:
+                missing.append(f"{prefix}{f}")
+    assert not missing, f"add ranges to nmdp_torch/config/validate.py: {missing}"
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["algo.iterations=-1"], "algo.iterations=-1: must be >= 1"),
+    (["problem.height=-3"], "problem.height=-3: must be >= 1"),
+    (["problem.height=0"], "problem.height=0: must be >= 1"),
+    (["problem.height=1", "problem.width=1"], "a grid needs at least 2 cells"),
+    (["problem=random_graph", "problem.n=0"], "problem.n=0: must be >= 2"),
+    (["problem=random_graph", "problem.n=3", "problem.num_terminal=3"], "problem.num_terminal=3: must be in [1,"),
+    (["problem=lmdp_file"], "problem.path is required"),
+    (["policy=mlp", "policy.hidden=[4,0]"], "policy.hidden=[4, 0]: every entry must be >= 1"),
+    (["critic.lam=1.5"], "critic.lam=1.5: must be in [0, 1]"),
+    (["formulation.gamma=nan"], "formulation.gamma=nan: must be finite"),
+    (["problem=pendulum", "algo.ls_factor=1"], "algo.ls_factor=1.0: must be > 1"),
+])
+def test_out_of_range_values_are_named_with_their_range(overrides, message):
+    from nmdp_torch.config.validate import validate
+    from nmdp_torch.errors import ConfigError
+    with pytest.raises(ConfigError) as e:
+        validate(compose(*overrides))
+    assert message in str(e.value)
+
+
+def test_default_configs_validate():
+    from nmdp_torch.config.validate import validate
+    for group, option in OPTIONS:
+        validate(compose(f"{group}={option}", *(["problem.path=x.npz"] if option.endswith("_file") else [])))
+
+
+@pytest.mark.parametrize("overrides,expect", [
+    (["algo.iterations=-1"], "algo.iterations=-1: must be >= 1"),
+    (["problem=lmdp_file"], "problem.path is required"),
+    (["problem=pendulum_lmdp", "policy=table"], "policy=table does not apply to problem=pendulum_lmdp"),
+])
+def test_bad_values_stop_the_cli_with_one_line_and_no_run_folder(cli, tmp_path, overrides, expect):
+    line = _one_line_error(cli("train.py", *overrides))
+    assert expect in line
+    assert not (tmp_path / "outputs").exists(), list((tmp_path / "outputs").rglob("*"))

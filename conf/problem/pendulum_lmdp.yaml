@@ -16,6 +16,3 @@ problem:
 
 formulation:
   gamma: 0.99
-
-policy:
-  hidden: [64, 64]
