@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import tempfile
+import zipfile
 from typing import Any
 
 import torch
@@ -48,12 +50,25 @@ def load_checkpoint(path: str) -> dict[str, Any]:
     path = os.path.expanduser(path)
     if not os.path.isfile(path):
         raise UserError(f"checkpoint not found: {path}")
+    foreign = f"{path}: not a checkpoint written by this program"
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head:
+        raise UserError(f"{path}: empty file, not a checkpoint (a run killed before its first save?)")
+    if head != b"PK\x03\x04":     # torch.save writes a zip archive
+        raise UserError(f"{foreign} (not a PyTorch zip archive)")
+    if not zipfile.is_zipfile(path):  # the zip's directory is at its end: a cut-off file lacks it
+        raise UserError(f"{path}: truncated checkpoint (the file ends early; "
+                        f"use an earlier checkpoint, they are written atomically)")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # a truncated or foreign file
-        raise UserError(f"cannot load checkpoint {path}: {type(e).__name__}: {e}") from None
+    except pickle.UnpicklingError:    # weights_only refused an object: never in our checkpoints
+        raise UserError(f"{foreign} (it holds Python objects beyond tensors, numbers and strings)") from None
+    except Exception as e:            # a CRC error, a missing record: the archive is damaged
+        first = (str(e).strip().splitlines() or [""])[0]
+        raise UserError(f"{path}: damaged checkpoint ({type(e).__name__}: {first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT or "config" not in ckpt:
-        raise UserError(f"{path} is not an nmdp_torch checkpoint (format {FORMAT})")
+        raise UserError(f"{foreign} (a PyTorch file without an nmdp_torch checkpoint's format {FORMAT})")
     return ckpt
 
 

@@ -255,3 +255,47 @@ def test_bad_values_stop_the_cli_with_one_line_and_no_run_folder(cli, tmp_path, 
     line = _one_line_error(cli("train.py", *overrides))
     assert expect in line
     assert not (tmp_path / "outputs").exists(), list((tmp_path / "outputs").rglob("*"))
+
+
+def test_damaged_checkpoints_say_what_is_wrong_in_one_line(cli, tmp_path):
+    from nmdp_torch.checkpoint import load_checkpoint
+    from nmdp_torch.errors import UserError
+    r = cli("train.py", "algo.iterations=2", "problem.height=4", "problem.width=4", "hydra.run.dir=a")
+    assert r.returncode == 0, r.stderr
+    good = (tmp_path / "a" / "checkpoint.pt").read_bytes()
+    (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 2])
+    (tmp_path / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
+    (tmp_path / "empty.pt").write_bytes(b"")
+    torch.save({"model": torch.nn.Linear(2, 2)}, tmp_path / "pickled.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    cases = {"truncated.pt": "truncated checkpoint", "random.pt": "not a checkpoint written by this program",
+             "empty.pt": "empty file", "pickled.pt": "not a checkpoint written by this program",
+             "foreign.pt": "not a checkpoint written by this program"}
+    for name, message in cases.items():
+        with pytest.raises(UserError) as e:
+            load_checkpoint(str(tmp_path / name))
+        assert str(e.value).startswith(f"{tmp_path / name}: {message}") and "\n" not in str(e.value)
+        assert "weights_only" not in str(e.value)
+    line = _one_line_error(cli("evaluate.py", f"checkpoint={tmp_path / 'truncated.pt'}"))
+    assert "truncated checkpoint" in line
+    line = _one_line_error(cli("train.py", f"resume={tmp_path / 'random.pt'}"))
+    assert "not a checkpoint written by this program" in line
+
+
+def test_damaged_npz_files_say_what_is_wrong(tmp_path):
+    from nmdp_torch.errors import UserError
+    from nmdp_torch.problems.files import read_npz
+    save_lmdp_file(str(tmp_path / "ok.npz"), grid_world(3, 3, formulation="fe"))
+    good = (tmp_path / "ok.npz").read_bytes()
+    (tmp_path / "text.npz").write_text("P0 = [[1, 0], [0, 1]]\n")
+    (tmp_path / "cut.npz").write_bytes(good[: len(good) // 2])
+    np.save(tmp_path / "one.npy", np.zeros(3))
+    os.replace(tmp_path / "one.npy", tmp_path / "one.npz")
+    np.savez(tmp_path / "objects.npz", q=np.array([{"a": 1}], dtype=object))
+    cases = {"text.npz": "not an npz archive (it is text)", "cut.npz": "truncated or damaged npz archive",
+             "one.npz": "not an npz archive (it is a single .npy array", "objects.npz": "pickled"}
+    assert set(read_npz(str(tmp_path / "ok.npz"))) >= {"q", "mu0"}
+    for name, message in cases.items():
+        with pytest.raises(UserError) as e:
+            read_npz(str(tmp_path / name))
+        assert message in str(e.value) and str(tmp_path / name) in str(e.value), str(e.value)

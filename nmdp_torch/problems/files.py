@@ -15,9 +15,31 @@ def read_npz(path: str) -> dict[str, np.ndarray]:
     path = os.path.expanduser(path)
     if not os.path.isfile(path):
         raise UserError(f"problem file not found: {path}")
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if not head.startswith(b"PK"):   # every .npz is a zip archive; say what it is instead
+        kind = ("an empty file" if not head else "a single .npy array (use numpy.savez)" if head.startswith(b"\x93NUMPY")
+                else "text" if _is_text(head) else "binary data of another format")
+        raise UserError(f"{path}: not an npz archive (it is {kind})")
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        raise UserError(f"cannot read {path} as a .npz file: {e}") from None
-    with data:
-        return {k: np.asarray(data[k]) for k in data.files}
+        with np.load(path, allow_pickle=False) as data:
+            return {k: np.asarray(data[k]) for k in data.files}
+    except ValueError as e:
+        if "pickle" in str(e):
+            raise UserError(f"{path}: holds an object (pickled) array; save plain numeric arrays") from None
+        raise UserError(f"{path}: damaged npz archive ({_first_line(e)})") from None
+    except (OSError, EOFError, zipfile.BadZipFile) as e:
+        raise UserError(f"{path}: truncated or damaged npz archive ({_first_line(e)})") from None
+
+
+def _is_text(head: bytes) -> bool:
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return True
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0]}" if text else type(e).__name__
