@@ -18,6 +18,10 @@ hydra:
     dir: outputs/train/${problem.name}-${formulation.name}-${algo.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}
+    # job folders named by what the job changed: 0_formulation=fe,seed=0
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [resume, problem.path]   # paths would make nested folders

@@ -54,7 +54,7 @@ def load_checkpoint(path: str) -> dict[str, Any]:
     with open(path, "rb") as f:
         head = f.read(4)
     if not head:
-        raise UserError(f"{path}: empty file, not a checkpoint (a run killed before its first save?)")
+        raise UserError(f"{path}: empty file, not a checkpoint")
     if head != b"PK\x03\x04":     # torch.save writes a zip archive
         raise UserError(f"{foreign} (not a PyTorch zip archive)")
     if not zipfile.is_zipfile(path):  # the zip's directory is at its end: a cut-off file lacks it
