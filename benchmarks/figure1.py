@@ -177,6 +177,7 @@ def main() -> None:
         args.seeds, args.iterations = 2, 15
 
     from nmdp_torch.exact.pendulum_dp import load_reference
+    from nmdp_torch.logger import eta_text
     from nmdp_torch.problems.pendulum import PendulumProblem
     J = load_reference(PendulumProblem())["J_star"]
 
@@ -205,8 +206,8 @@ def main() -> None:
         for r in pool.imap_unordered(run_one, jobs):
             runs.append(r)
             print(f"  [{len(runs)}/{len(jobs)}] {r['name']} seed {r['seed']}: final {r['costs'][-1]:.4f} "
-                  f"({r['costs'][-1] / J:.4f} J*) in {r['wall_s'][-1]:.0f} s  [{time.perf_counter() - t0:.0f} s]",
-                  file=sys.stderr, flush=True)
+                  f"({r['costs'][-1] / J:.4f} J*) in {r['wall_s'][-1]:.0f} s  "
+                  f"[{eta_text(len(runs), 0, len(jobs), time.perf_counter() - t0)}]", file=sys.stderr, flush=True)
     runs.sort(key=lambda r: (r["name"], r["seed"]))
     table = summarise(runs, J)
     print_table(table)

@@ -183,10 +183,13 @@ def main() -> None:
         print(table(tput, list(tput[0])))
     runs = []
     if not args.throughput_only:
+        from nmdp_torch.logger import eta_text
+        n_runs, t0 = len(args.formulations) * len(args.schemes) * len(args.M), time.perf_counter()
         for f in args.formulations:
             for scheme in args.schemes:
                 for M in args.M:
-                    print(f"training {f} {scheme} M={M} ...", file=sys.stderr, flush=True)
+                    print(f"training {f} {scheme} M={M} (run {len(runs) + 1}/{n_runs}; "
+                          f"{eta_text(len(runs), 0, n_runs, time.perf_counter() - t0)}) ...", file=sys.stderr, flush=True)
                     runs.append(train(f, scheme, M, args.iterations or default_iterations(), args.seed,
                                       args.override))
                     r = runs[-1]

@@ -5,5 +5,8 @@ defaults:
 hydra:
   run:
     dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+  job_logging:
+    root:
+      handlers: [file]
   job:
     chdir: false

@@ -20,6 +20,11 @@ hydra:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
     # job folders named by what the job changed: 0_formulation=fe,seed=0
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  # Python logging (our progress lines, library warnings) goes to the run folder's train.log
+  # only; the console gets the same lines from the program itself
+  job_logging:
+    root:
+      handlers: [file]
   job:
     chdir: false
     config:

@@ -15,6 +15,7 @@ from . import config, distributed
 from .checkpoint import load_checkpoint, write_json
 from .config.validate import validate
 from .errors import NonFiniteError, UserError
+from .logger import say
 from .seeding import seed_everything
 
 
@@ -33,7 +34,7 @@ def user_errors(run_dir: str | None = None):
         _remove_if_unused(run_dir)
         sys.exit(2)
     except (NonFiniteError, distributed.OutOfSyncError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        say(f"error: {e}")        # kept in the run's log: the run folder has a story to tell
         sys.exit(1)
 
 
@@ -120,9 +121,9 @@ def run_train(cfg: DictConfig) -> dict:
             trainer.restore(ckpt)
             trainer.resumed_from = str(cfg.resume)
         if distributed.is_main():
-            print(f"run dir: {run_dir}", file=sys.stderr)
+            say(f"run dir: {run_dir}")
             if ckpt is not None:
-                print(f"resumed from {cfg.resume} at iteration {trainer.iteration}", file=sys.stderr)
+                say(f"resumed from {cfg.resume} at iteration {trainer.iteration}")
         metrics = trainer.fit()
         report(trainer, metrics)
         return metrics
@@ -146,9 +147,9 @@ def run_evaluate(cfg: DictConfig) -> dict:
         write_json(path, metrics)
         for k, v in metrics.items():
             if isinstance(v, (int, float)):
-                print(f"{k}: {v:.6g}" if isinstance(v, float) else f"{k}: {v}", file=sys.stderr)
-        print(f"metrics: {path}", file=sys.stderr)
+                say(f"{k}: {v:.6g}" if isinstance(v, float) else f"{k}: {v}")
+        say(f"metrics: {path}")
         for f in sorted(os.listdir(out_dir)):
             if f.endswith((".png", ".gif", ".mp4")):
-                print(f"figure:  {os.path.join(out_dir, f)}", file=sys.stderr)
+                say(f"figure:  {os.path.join(out_dir, f)}")
         return metrics

@@ -54,6 +54,12 @@ def test_train_then_evaluate(cli, tmp_path):
     run = tmp_path / "run"
     for line in ("tensorboard:", "checkpoint:", "metrics:"):
         assert line in r.stderr
+    # not a terminal: progress lines with elapsed time and ETA, and the same lines in train.log
+    progress = [ln for ln in r.stderr.splitlines() if ln.startswith("[")]
+    assert [ln.split("]")[0] for ln in progress] == ["[1/12", "[10/12", "[12/12"]
+    assert all("elapsed" in ln and "ETA" in ln for ln in progress)
+    log = (run / "train.log").read_text()
+    assert all(ln in log for ln in progress) and "done: objective=" in log
     m = json.loads((run / "metrics.json").read_text())
     for key in ("objective", "optimum", "relative_gap", "iterations", "samples", "wall_time_s"):
         assert key in m
@@ -299,3 +305,21 @@ def test_damaged_npz_files_say_what_is_wrong(tmp_path):
         with pytest.raises(UserError) as e:
             read_npz(str(tmp_path / name))
         assert message in str(e.value) and str(tmp_path / name) in str(e.value), str(e.value)
+
+
+def test_progress_bar_on_a_terminal_and_lines_with_eta_otherwise(tmp_path, capsys, caplog):
+    import logging
+
+    from nmdp_torch.logger import RunLogger, progress
+    logger = RunLogger(str(tmp_path), log_every=5, total=10, bar=True, keys=("objective",))
+    with caplog.at_level(logging.INFO, logger="nmdp_torch"):
+        for step in range(1, 11):
+            logger.log({"objective": 1.0 / step}, step)
+        logger.close()
+    err = capsys.readouterr().err
+    assert "10/10" in err and "objective=0.1" in err and "it/s" in err     # tqdm's bar, with its ETA
+    assert "[5/10] elapsed" in caplog.text and "[10/10] elapsed" in caplog.text   # the log keeps lines
+    assert sum(1 for _ in progress(range(4), 4, "evaluation", every_s=0.0)) == 4
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("evaluation")]
+    assert lines == [f"evaluation: {i}/4, " + lines[i - 1].split(", ", 1)[1] for i in (1, 2, 3)]
+    assert all("ETA" in ln for ln in lines)

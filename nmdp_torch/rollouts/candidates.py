@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..logger import progress as show_progress
 from ..problems.successors import Successors
 from .tabular import Trajectories
 
@@ -44,20 +45,23 @@ class CandidateTrajectories(Trajectories):
 def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formulation: str,
                                   scheme: str, M: int, generator: torch.Generator | None = None, *,
                                   burn_in: int = 0, start: torch.Tensor | None = None,
-                                  keep_candidates: bool = True, kl_nodes: int | None = None) -> CandidateTrajectories:
+                                  keep_candidates: bool = True, kl_nodes: int | None = None,
+                                  progress: str | None = None) -> CandidateTrajectories:
     """``num`` rollouts of at most ``horizon`` steps from the problem's start (or ``start``).
 
     First exit stops a run on entering 𝒯 (and the batch once all have); IHD and IH run the
     full horizon. ``keep_candidates=False`` drops the candidate sets (evaluation);
     ``kl_nodes`` takes each step's KL from that many Gauss–Hermite nodes instead of from the
     sampling candidates (evaluation: an accurate KL whatever the sampling scheme).
+    ``progress``: a label; the steps then show progress with ETA (evaluations take minutes).
     """
     fe = formulation == "fe"
     x = problem.initial_states(num) if start is None else start.clone()
     live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
     states, active, qs, kls, exits, nexts, bases = [x], [], [], [], [], [], []
     with torch.no_grad():
-        for _ in range(horizon):
+        steps = range(horizon) if progress is None else show_progress(range(horizon), horizon, progress)
+        for _ in steps:
             if fe and not bool(live.any()):
                 break
             succ = problem.candidates(x, scheme, M, generator)

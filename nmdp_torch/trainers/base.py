@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from .. import distributed
 from ..checkpoint import save_checkpoint, write_json
 from ..errors import ConfigError, NonFiniteError
-from ..logger import RunLogger
+from ..logger import RunLogger, say
 
 
 class Trainer:
@@ -118,12 +118,13 @@ class Trainer:
 
     def fit(self) -> dict[str, Any]:
         cfg = self.cfg
+        total = self.total_iterations
         logger = RunLogger(self.run_dir, enabled=self.rank == 0, log_every=cfg.log_every,
-                           progress=cfg.progress, keys=self.progress_keys, start_step=self.iteration)
+                           progress=cfg.progress, keys=self.progress_keys, start_step=self.iteration,
+                           total=total)
         if self.resumed_from:
             logger.continue_from(os.path.dirname(os.path.abspath(self.resumed_from)))
         self._t0 = time.perf_counter()
-        total = self.total_iterations
         try:
             while self.iteration < total:
                 it = self.iteration
@@ -140,6 +141,7 @@ class Trainer:
                     self.save()
                 if stop:
                     break
+            logger.close()      # the bar ends before a long final evaluation shows its own progress
             self.save()
             metrics = {**self.final_metrics(), "iterations": self.iteration,
                        "samples": self.samples * self.world_size,
@@ -167,7 +169,7 @@ def report(trainer: Trainer, metrics: dict[str, Any]) -> None:
     keys = [k for k in ("objective", "optimum", "relative_gap", "noiseless_cost") if k in metrics]
     summary = "  ".join(f"{k}={metrics[k]:.6g}" if isinstance(metrics[k], float) else f"{k}={metrics[k]}"
                         for k in keys)
-    print(f"done: {summary}", file=sys.stderr)
-    print(f"tensorboard: tensorboard --logdir {os.path.join(d, 'tensorboard')}", file=sys.stderr)
-    print(f"checkpoint:  {trainer.checkpoint_path}", file=sys.stderr)
-    print(f"metrics:     {os.path.join(d, 'metrics.json')}", file=sys.stderr)
+    say(f"done: {summary}")
+    say(f"tensorboard: tensorboard --logdir {os.path.join(d, 'tensorboard')}")
+    say(f"checkpoint:  {trainer.checkpoint_path}")
+    say(f"metrics:     {os.path.join(d, 'metrics.json')}")

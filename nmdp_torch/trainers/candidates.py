@@ -31,6 +31,7 @@ from .. import distributed
 from ..config import value
 from ..critics import CriticBatch, build_continuous_critic
 from ..errors import ConfigError
+from ..logger import say
 from ..exact import pendulum_lmdp as ground_truth
 from ..gradients.infinite_horizon import theorem8_gradient
 from ..gradients.natural import natural_direction
@@ -167,20 +168,22 @@ class CandidateActorCriticTrainer(Trainer):
         return out
 
     # ------------------------------------------------------------------ results
-    def evaluate_objective(self, num: int, seed: int) -> dict[str, float]:
+    def evaluate_objective(self, num: int, seed: int, progress: str | None = None) -> dict[str, float]:
         """Monte Carlo J of the final policy on MuJoCo (see :func:`monte_carlo_objective`)."""
         a = self.cfg.algo
         return monte_carlo_objective(self.problem, self.policy, self.formulation, self.gamma, num,
                                      int(a.eval_candidates), int(a.eval_kl_nodes),
                                      generator(seed, "eval", self.rank), burn_in=int(a.eval_burn_in),
-                                     scheme=value(a.eval_scheme))
+                                     scheme=value(a.eval_scheme), progress=progress)
 
     def final_metrics(self) -> dict[str, Any]:
         a = self.cfg.algo
-        if self.rank == 0 and self.cfg.progress:      # minutes on IHD/IH: say what is running
-            print(f"final evaluation: {a.eval_rollouts} Monte Carlo rollouts on MuJoCo "
-                  f"({a.eval_scheme}, {a.eval_candidates} candidates per step) ...", file=sys.stderr, flush=True)
-        mc = self.evaluate_objective(int(a.eval_rollouts), self.cfg.seed)
+        shown = self.rank == 0 and self.cfg.progress     # minutes on IHD/IH: say what is running
+        if shown:
+            say(f"final evaluation: {a.eval_rollouts} Monte Carlo rollouts on MuJoCo "
+                f"({a.eval_scheme}, {a.eval_candidates} candidates per step) ...")
+        mc = self.evaluate_objective(int(a.eval_rollouts), self.cfg.seed,
+                                     progress="final evaluation, steps" if shown else None)
         return {"objective": mc["objective"], "objective_stderr": mc["stderr"],
                 "optimum_discretised": self.optimum,
                 "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
@@ -211,7 +214,7 @@ class CandidateActorCriticTrainer(Trainer):
     # ------------------------------------------------------------------ evaluate.py
     def evaluate(self, eval_cfg, out_dir: str) -> dict[str, Any]:
         from ..problems.pendulum_lmdp_viz import animate, plot_evaluation
-        mc = self.evaluate_objective(int(eval_cfg.num_rollouts), int(eval_cfg.seed))
+        mc = self.evaluate_objective(int(eval_cfg.num_rollouts), int(eval_cfg.seed), progress="evaluation, steps")
         metrics = {"objective": mc["objective"], "objective_stderr": mc["stderr"],
                    "optimum_discretised": self.optimum,
                    "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
@@ -230,7 +233,7 @@ class CandidateActorCriticTrainer(Trainer):
             metrics["animation"] = gif if ok else None
             metrics["animation_note"] = note
             if not ok:
-                print(f"animation skipped: {note}", file=sys.stderr)
+                say(f"animation skipped: {note}")
         return metrics
 
     def plot_horizon(self) -> int:
@@ -266,7 +269,7 @@ def evaluation_horizon(formulation: str, gamma: float | None, burn_in: int) -> i
 
 def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma: float | None, num: int,
                           candidates: int, kl_nodes: int, gen: torch.Generator, *,
-                          burn_in: int = 200, scheme: str = "cells") -> dict[str, float]:
+                          burn_in: int = 200, scheme: str = "cells", progress: str | None = None) -> dict[str, float]:
     """J of the continuous tilted policy Π_θ ∝ P0 exp(−f_θ) on the real MuJoCo dynamics.
 
     ``num`` rollouts. ``scheme="cells"`` (default): the noise's ``candidates`` equal cells,
@@ -283,7 +286,8 @@ def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma
         raise ConfigError(f"algo.eval_scheme must be cells or random, got {scheme!r}")
     traj = sample_candidate_trajectories(problem, policy, num, horizon, formulation, scheme, candidates,
                                          gen, burn_in=burn_in if formulation == "ih" else 0,
-                                         keep_candidates=False, kl_nodes=kl_nodes if scheme == "random" else None)
+                                         keep_candidates=False, kl_nodes=kl_nodes if scheme == "random" else None,
+                                         progress=progress)
     J, se = batch_objective(traj, formulation, gamma)
     out = {"objective": J, "stderr": se, "eval_rollouts": num, "eval_horizon": horizon,
            "eval_scheme": scheme, "eval_candidates": candidates,
