@@ -90,7 +90,7 @@ RANGES: dict[str, Range] = {
     "algo.env_steps": COUNT, "algo.num_envs": COUNT, "algo.frames_per_batch": COUNT, "algo.epochs": COUNT,
     "algo.minibatch": COUNT, "algo.clip": gt(0), "algo.gamma": UNIT, "algo.gae_lambda": UNIT,
     "algo.entropy_coef": ge(0), "algo.init_log_std": ANY, "algo.critic_hidden": COUNT,
-    "algo.max_grad_norm": gt(0), "algo.candidates": ge(2), "algo.cg_iterations": COUNT,
+    "algo.max_grad_norm": gt(0), "algo.candidates": COUNT, "algo.cg_iterations": COUNT,
     "algo.cg_damping": ge(0), "algo.fisher_sources": COUNT, "algo.eval_rollouts": ge(2),
     "algo.eval_candidates": ge(2), "algo.eval_kl_nodes": ge(2), "algo.eval_burn_in": ge(0),
     # top level (train.yaml, evaluate.yaml)
