@@ -1,5 +1,6 @@
 defaults:
   - evaluate_schema
+  - override hydra/help: evaluate
   - _self_
 
 hydra:

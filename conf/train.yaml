@@ -9,6 +9,7 @@ defaults:
   - critic: lstd
   - algo: actor_critic
   - problem: grid
+  - override hydra/help: train
   - _self_
 
 seed: 0

@@ -323,3 +323,30 @@ def test_progress_bar_on_a_terminal_and_lines_with_eta_otherwise(tmp_path, capsy
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("evaluation")]
     assert lines == [f"evaluation: {i}/4, " + lines[i - 1].split(", ", 1)[1] for i in (1, 2, 3)]
     assert all("ETA" in ln for ln in lines)
+
+
+def test_help_explains_groups_options_and_docs(cli):
+    r = cli("train.py", "--help")
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert "schema/" not in out and "Docs: README.md" in out
+    for group in GROUPS:
+        options = sorted(o for g, o in OPTIONS if g == group)
+        lines = [ln for ln in out.splitlines() if ln.strip().startswith(group + " ")]
+        assert len(lines) == 1, (group, lines)                      # each group once
+        if group != "formulation":
+            assert lines[0].rstrip().endswith(", ".join(options)), lines[0]
+    for option in ("seed=", "algo.iterations=", "resume=", "hydra/launcher=", "torchrun"):
+        assert option in out
+    r = cli("evaluate.py", "--help")
+    assert r.returncode == 0 and "checkpoint=PATH" in r.stdout and "num_rollouts" in r.stdout
+
+
+def test_done_line_prints_what_is_known(cli, tmp_path):
+    r = cli("train.py", "problem=lds", "algo.iterations=3", "progress=false", "hydra.run.dir=a")
+    assert r.returncode == 0, r.stderr
+    done = next(ln for ln in r.stderr.splitlines() if ln.startswith("done:"))
+    assert "None" not in done and "objective=" in done and "no exact optimum" in done
+    r = cli("train.py", "problem=lds_ring", "problem.n=4", "algo.iterations=3", "progress=false", "hydra.run.dir=b")
+    done = next(ln for ln in r.stderr.splitlines() if ln.startswith("done:"))
+    assert "None" not in done and "riccati_lower_bound=" in done and "gap_to_riccati=" in done

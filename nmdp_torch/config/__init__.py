@@ -60,6 +60,8 @@ def register() -> None:
     global _registered
     if _registered:
         return
+    # --help lists each group's options from conf/ (the schema/* groups are an implementation detail)
+    OmegaConf.register_new_resolver("options", _group_options, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
@@ -67,6 +69,14 @@ def register() -> None:
         for name, schema in module.SCHEMAS.items():
             cs.store(group=f"schema/{group}", name=name, node=schema)
     _registered = True
+
+
+def _group_options(group: str) -> str:
+    from hydra.core.global_hydra import GlobalHydra
+    gh = GlobalHydra.instance()
+    if not gh.is_initialized():
+        return "(see conf/" + group + "/)"
+    return ", ".join(gh.config_loader().get_group_options(group))
 
 
 def plain(node: Any) -> Any:

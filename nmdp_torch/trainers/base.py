@@ -166,9 +166,15 @@ def report(trainer: Trainer, metrics: dict[str, Any]) -> None:
     if trainer.rank != 0:
         return
     d = trainer.run_dir
-    keys = [k for k in ("objective", "optimum", "relative_gap", "noiseless_cost") if k in metrics]
+    # what is known: an LDS without an exact optimum reports its Riccati bound instead of None
+    keys = [k for k in ("objective", "optimum", "relative_gap", "riccati_lower_bound", "gap_to_riccati",
+                        "noiseless_cost", "cost_over_optimum")
+            if metrics.get(k) is not None
+            and not (k in ("riccati_lower_bound", "gap_to_riccati") and metrics.get("optimum") is not None)]
     summary = "  ".join(f"{k}={metrics[k]:.6g}" if isinstance(metrics[k], float) else f"{k}={metrics[k]}"
                         for k in keys)
+    if "optimum" in metrics and metrics["optimum"] is None and "riccati_lower_bound" not in metrics:
+        summary += "  (no exact optimum is known for this problem)"
     say(f"done: {summary}")
     say(f"tensorboard: tensorboard --logdir {os.path.join(d, 'tensorboard')}")
     say(f"checkpoint:  {trainer.checkpoint_path}")
