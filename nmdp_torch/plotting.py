@@ -39,12 +39,14 @@ def plot_tabular_evaluation(problem, evaluation, optimum, traj, formulation: str
             _draw_paths(ax, problem, paths, num_paths)
             _mark_goals(ax, problem)
             ax.set_xticks([]), ax.set_yticks([])
-        fig.colorbar(im, ax=axes[:2], shrink=0.8, label="value")
+            ax.legend(loc="upper left", fontsize=7, framealpha=0.7)
+        value = "relative value v(x) − mean (average cost)" if formulation == "ih" else "value v(x), expected cost-to-go"
+        fig.colorbar(im, ax=axes[:2], shrink=0.8, label=value)
         mu = evaluation.mu / evaluation.mu.sum()
         im = axes[2].imshow(_grid_image(problem, mu), cmap="magma")
         axes[2].set_title("visitation μ (learned policy)")
         axes[2].set_xticks([]), axes[2].set_yticks([])
-        fig.colorbar(im, ax=axes[2], shrink=0.8)
+        fig.colorbar(im, ax=axes[2], shrink=0.8, label="share of visits μ(x) / Σ μ")
     else:
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), constrained_layout=True)
         axes[0].scatter(v_star.numpy(), v.numpy(), s=12)
@@ -69,11 +71,12 @@ def _draw_paths(ax, problem, traj, num: int) -> None:
     for k in range(states.shape[0]):
         L = int(active[k].sum()) + 1
         path = rc[states[k, :L]].astype(float) + rng.uniform(-0.15, 0.15, size=2)
-        ax.plot(path[:, 1], path[:, 0], "-", color="white", lw=1.0, alpha=0.8)
-        ax.plot(path[0, 1], path[0, 0], "o", color="white", ms=3)
+        ax.plot(path[:, 1], path[:, 0], "-", color="white", lw=1.0, alpha=0.8,
+                label="sampled trajectories" if k == 0 else None)
+        ax.plot(path[0, 1], path[0, 0], "o", color="white", ms=3, label="start" if k == 0 else None)
 
 
 def _mark_goals(ax, problem) -> None:
     rc = problem.coords.numpy()
     goal = (problem.q == problem.q.min()).numpy()
-    ax.plot(rc[goal, 1], rc[goal, 0], "*", color="red", ms=12)
+    ax.plot(rc[goal, 1], rc[goal, 0], "*", color="red", ms=12, ls="none", label="goal (lowest state cost)")

@@ -41,21 +41,23 @@ def plot_evaluation(problem, policy, critic, grid, traj, formulation: str, path:
     if formulation == "ih":
         v_star = v_star - v_star.mean()
     fig, axes = plt.subplots(2, 2, figsize=(12, 9))
-    panels = [(axes[0, 0], a, w, f.numpy(), "learned tilt f_θ(α, ω)"),
-              (axes[0, 1], a, w, v.numpy(), "learned value v (critic)"),
+    value = "relative value (− mean)" if formulation == "ih" else "value (expected cost-to-go)"
+    panels = [(axes[0, 0], a, w, f.numpy(), "learned tilt f_θ(α, ω)", "tilt f_θ: Π ∝ P0 exp(−f_θ)"),
+              (axes[0, 1], a, w, v.numpy(), "learned value v (critic)", f"v, {value}"),
               (axes[1, 0], torch.from_numpy(alphas), torch.from_numpy(omegas), v_star,
-               f"discretised optimum v* (grid {na}×{nw})")]
+               f"discretised optimum v* (grid {na}×{nw})", f"v*, {value}")]
     vmin, vmax = np.percentile(np.concatenate([v.numpy().ravel(), v_star.ravel()]), [1, 99])
     states = traj.states.numpy()
-    for ax, xs, ys, Z, title in panels:
+    for ax, xs, ys, Z, title, bar in panels:
         kw = {"vmin": vmin, "vmax": vmax} if "value" in title or "v*" in title else {}
         im = ax.pcolormesh(xs.numpy(), ys.numpy(), Z.T, shading="auto", cmap="viridis", **kw)
-        fig.colorbar(im, ax=ax)
+        fig.colorbar(im, ax=ax, label=bar)
         for k in range(states.shape[0]):
-            for sa, sw in _segments(states[k, :, 0], states[k, :, 1]):
-                ax.plot(sa, sw, "w-", lw=0.7, alpha=0.8)
-        ax.plot([0], [0], "r*", ms=10)
+            for i, (sa, sw) in enumerate(_segments(states[k, :, 0], states[k, :, 1])):
+                ax.plot(sa, sw, "w-", lw=0.7, alpha=0.8, label="sampled trajectories" if k == i == 0 else None)
+        ax.plot([float(problem.start[0])], [float(problem.start[1])], "r*", ms=10, ls="none", label="start state")
         ax.set(xlabel="α (0 = hanging, ±π = upright)", ylabel="ω", title=title, ylim=(-8, 8))
+        ax.legend(loc="lower left", fontsize=7, framealpha=0.7)
     ax = axes[1, 1]
     cost = traj.cost.numpy()
     t = np.arange(cost.shape[1]) * problem.dt

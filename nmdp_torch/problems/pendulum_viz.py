@@ -95,9 +95,10 @@ def plot_rollouts(path: str, problem: PendulumProblem, clean, noisy, field_fn, r
     ax1.plot(t, clean.alpha[0].numpy(), "k", label="noiseless")
     for i in range(min(num_noisy, noisy.k)):
         ax1.plot(t, noisy.alpha[i].numpy(), color="0.5", lw=0.5)
-    ax1.axhline(math.pi, color="y", ls="--")
+    ax1.axhline(math.pi, color="y", ls="--", label="α = ±π: upright")
     ax1.axhline(-math.pi, color="y", ls="--")
     ax1.set(ylabel="α (unwrapped)")
+    ax1.legend(fontsize=7)
     ax2 = fig.add_subplot(gs[1, 1], sharex=ax1)
     ax2.step(t[:-1], clean.torque[0].numpy(), "k", where="post", label="noiseless torque")
     if reference is not None and "controls" in reference:
@@ -107,7 +108,7 @@ def plot_rollouts(path: str, problem: PendulumProblem, clean, noisy, field_fn, r
         if float(np.dot(ref_u[:20], first[:20])) < 0:
             ref_u = -ref_u
         ax2.step(t[:-1], ref_u, "C1", where="post", lw=0.8, label="open-loop optimum")
-    ax2.axhline(problem.u_max, color="r", ls=":")
+    ax2.axhline(problem.u_max, color="r", ls=":", label="±u_max: bound on the command")
     ax2.axhline(-problem.u_max, color="r", ls=":")
     ax2.set(xlabel="time (s)", ylabel="torque u")
     ax2.legend(fontsize=7)
