@@ -107,6 +107,11 @@ def run_train(cfg: DictConfig) -> dict:
     with user_errors(run_dir):
         validate(cfg)                              # every range, before any work
         distributed.init()
+        # one run folder: each rank's Hydra named its own by its clock; rank 0's is the run's
+        main_dir = distributed.broadcast_from_main(run_dir)
+        if main_dir != run_dir:
+            _remove_if_unused(run_dir)
+            run_dir = main_dir
         ckpt = None
         # train.py put the checkpoint's overrides first (resume_argv), so cfg is the resumed run's
         overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]

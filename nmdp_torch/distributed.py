@@ -68,6 +68,15 @@ def barrier() -> None:
         dist.barrier()
 
 
+def broadcast_from_main(obj):
+    """Rank 0's ``obj`` (a picklable value) on every rank; ``obj`` itself when not distributed."""
+    if not active():
+        return obj
+    box = [obj]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
+
+
 def all_gather_cat(t: torch.Tensor) -> torch.Tensor:
     """Every rank's ``t`` (same shape on each) concatenated along dim 0 in rank order; ``t`` itself
     when not distributed. For estimators that need the pooled batch (a baseline, PI² weights)."""

@@ -18,11 +18,11 @@ from nmdp_torch import distributed
 from nmdp_torch.trainers import build_trainer
 
 
-def torchrun(tmp_path, *overrides: str, nproc: int = 2) -> subprocess.CompletedProcess:
+def torchrun(tmp_path, *overrides: str, nproc: int = 2, run_dir: str = "run") -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
            "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           os.path.join(ROOT, "train.py"), *overrides, "progress=false", "hydra.run.dir=run"]
+           os.path.join(ROOT, "train.py"), *overrides, "progress=false", f"hydra.run.dir={run_dir}"]
     return subprocess.run(cmd, cwd=str(tmp_path), env=env, capture_output=True, text=True, timeout=300)
 
 
@@ -52,6 +52,13 @@ def test_every_trainer_family_agrees_across_two_ranks(family, tmp_path):
     assert "disagree" not in r.stderr
     ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ckpt["iteration"] >= 2
+
+
+def test_ranks_share_rank_0s_run_folder(tmp_path):
+    # each rank's Hydra names a folder by its own clock; here they differ by construction
+    r = torchrun(tmp_path, *FAMILIES["tabular_actor_critic"], run_dir="run_${oc.env:RANK}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "run_0" / "checkpoint.pt").is_file() and not (tmp_path / "run_1").exists()
 
 
 def _desync_worker(rank: int, world: int, store: str, q) -> None:
