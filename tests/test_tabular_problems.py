@@ -132,5 +132,5 @@ def test_missing_or_unreadable_file(tmp_path):
     with pytest.raises(UserError, match="not found"):
         load_lmdp_file(str(tmp_path / "nope.npz"))
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    with pytest.raises(UserError, match="cannot read"):
+    with pytest.raises(UserError, match="not an npz archive"):
         load_lmdp_file(str(tmp_path / "junk.npz"))
