@@ -4,14 +4,13 @@ two-worker run equals one process on the pooled batch."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 
 import pytest
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 
 from conftest import ROOT, compose
 from nmdp_torch import distributed
@@ -44,49 +43,57 @@ FAMILIES = {
 }
 
 
-@pytest.mark.parametrize("family", list(FAMILIES))
-def test_every_trainer_family_agrees_across_two_ranks(family, tmp_path):
-    # rc 0 means the per-iteration agreement check (tested below to catch a disagreement) passed
-    r = torchrun(tmp_path, *FAMILIES[family])
+POOLED = {f"pooled_{algo}": ["problem=pendulum", "problem.horizon=20", "algo.iterations=3", f"algo={algo}",
+                              "algo.baseline=none", "algo.num_rollouts=8", "algo.ls_rollouts=4"]
+          for algo in ("nmdp_reinforce", "gauss_newton")}
+
+
+@pytest.fixture
+def two_ranks(tmp_path_factory):
+    """Every family and the pooled-batch configs trained under 2 gloo workers, in one torchrun."""
+    out = tmp_path_factory.mktemp("dp")
+    spec = out / "spec.json"
+    spec.write_text(json.dumps({**FAMILIES, **POOLED, "desync": PENDULUM}))
+    env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                        os.path.join(ROOT, "tests", "dp_worker.py"), str(spec), str(out)],
+                       env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "disagree" not in r.stderr
-    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
-    assert ckpt["iteration"] >= 2
+    return out, json.loads((out / "results.json").read_text())
 
 
-def test_ranks_share_rank_0s_run_folder(tmp_path):
-    # each rank's Hydra names a folder by its own clock; here they differ by construction
-    r = torchrun(tmp_path, *FAMILIES["tabular_actor_critic"], run_dir="run_${oc.env:RANK}")
+def test_every_trainer_family_agrees_across_two_ranks_and_matches_the_pooled_batch(two_ranks):
+    # one test, so that one torchrun serves both checks (a module fixture would rerun per xdist worker)
+    out, results = two_ranks
+    bad = {name: results[name]["status"] for name in FAMILIES if results[name]["status"] != "ok"}
+    assert not bad, bad                       # the per-iteration check (tested below) found no disagreement
+    # the check itself: a parameter one ulp off on rank 1 stops the run at once, named
+    assert results["desync"]["iterations"] == 1, results["desync"]
+    assert "disagree on parameter 'policy.theta' after iteration 1" in results["desync"]["status"]
+    for name in FAMILIES:
+        rank0, rank1 = torch.load(out / f"{name}.pt", weights_only=True)
+        assert rank0.keys() == rank1.keys() and all(torch.equal(rank0[k], rank1[k]) for k in rank0), name
+        assert results[name]["iterations"] >= 2, name
+    # where the estimator makes it exact, two ranks equal one process on their pooled batch:
+    # baseline=none makes the mean of the ranks' mean gradients the pooled mean gradient;
+    # Gauss–Newton solves with the pooled H; the CRN line search pools its candidates' means
+    for name, overrides in POOLED.items():
+        assert results[name]["status"] == "ok", results[name]
+        parallel = torch.load(out / f"{name}.pt", weights_only=True)[0]["policy.theta"]
+        base = [o for o in overrides if not o.startswith(("algo.num_rollouts", "algo.ls_rollouts"))]
+        single = _pooled_single_process(base, k=8, m=4)
+        initial = build_trainer(compose(*base, "progress=false"), "unused").policy.theta.detach()
+        assert not torch.equal(parallel, initial), name     # the line search accepted steps
+        torch.testing.assert_close(parallel, single, rtol=1e-9, atol=1e-9, msg=name)
+
+
+def test_the_issue_command_runs_under_torchrun_in_rank_0s_folder(tmp_path):
+    # what a user types (through train.py): it used to fail after the whole run. Each rank's Hydra
+    # names a folder by its own clock; here they differ by construction, and rank 0's is the run's
+    r = torchrun(tmp_path, *PENDULUM, run_dir="run_${oc.env:RANK}")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert (tmp_path / "run_0" / "checkpoint.pt").is_file() and not (tmp_path / "run_1").exists()
-
-
-def _desync_worker(rank: int, world: int, store: str, q) -> None:
-    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
-    try:
-        a = torch.zeros(4)
-        b = torch.arange(3.0)
-        if rank == 1:
-            b[2] = torch.nextafter(b[2], torch.tensor(10.0))   # one ulp off on one rank
-        distributed.check_in_sync([("policy.a", a), ("policy.b", b)], iteration=7)
-        q.put((rank, "no error"))
-    except distributed.OutOfSyncError as e:
-        q.put((rank, str(e)))
-    finally:
-        dist.destroy_process_group()
-
-
-def test_agreement_check_names_the_iteration_and_parameter(tmp_path):
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    procs = [ctx.Process(target=_desync_worker, args=(r, 2, str(tmp_path / "store"), q)) for r in range(2)]
-    for p in procs:
-        p.start()
-    out = dict(q.get(timeout=120) for _ in procs)
-    for p in procs:
-        p.join(60)
-    for rank in (0, 1):
-        assert "'policy.b'" in out[rank] and "after iteration 7" in out[rank], out
+    assert torch.load(tmp_path / "run_0" / "checkpoint.pt", weights_only=True)["iteration"] == 3
+    assert not (tmp_path / "run_1").exists()
 
 
 def _pooled_single_process(overrides: list[str], k: int, m: int, ranks: int = 2):
@@ -122,16 +129,3 @@ def _pooled_single_process(overrides: list[str], k: int, m: int, ranks: int = 2)
     return trainer.policy.theta.detach()
 
 
-@pytest.mark.parametrize("algo", ["nmdp_reinforce", "gauss_newton"])
-def test_two_ranks_equal_one_process_on_the_pooled_batch(algo, tmp_path):
-    # baseline=none: the mean gradient of two ranks' batches is the pooled batch's mean gradient;
-    # Gauss–Newton solves with the pooled H; the CRN line search pools its candidates' means
-    overrides = ["problem=pendulum", "problem.horizon=20", "algo.iterations=3", f"algo={algo}",
-                 "algo.baseline=none"]
-    r = torchrun(tmp_path, *overrides, "algo.num_rollouts=8", "algo.ls_rollouts=4")
-    assert r.returncode == 0, r.stderr[-3000:]
-    parallel = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["state"]["theta"]
-    single = _pooled_single_process(overrides, k=8, m=4)
-    initial = build_trainer(compose(*overrides, "progress=false"), "unused").policy.theta.detach()
-    assert not torch.equal(parallel, initial)    # the line search accepted steps
-    torch.testing.assert_close(parallel, single, rtol=1e-9, atol=1e-9)
