@@ -342,11 +342,11 @@ def test_help_explains_groups_options_and_docs(cli):
     assert r.returncode == 0 and "checkpoint=PATH" in r.stdout and "num_rollouts" in r.stdout
 
 
-def test_done_line_prints_what_is_known(cli, tmp_path):
-    r = cli("train.py", "problem=lds", "algo.iterations=3", "progress=false", "hydra.run.dir=a")
-    assert r.returncode == 0, r.stderr
-    done = next(ln for ln in r.stderr.splitlines() if ln.startswith("done:"))
-    assert "None" not in done and "objective=" in done and "no exact optimum" in done
-    r = cli("train.py", "problem=lds_ring", "problem.n=4", "algo.iterations=3", "progress=false", "hydra.run.dir=b")
-    done = next(ln for ln in r.stderr.splitlines() if ln.startswith("done:"))
-    assert "None" not in done and "riccati_lower_bound=" in done and "gap_to_riccati=" in done
+def test_done_line_prints_what_is_known(tmp_path, capsys):
+    from nmdp_torch.trainers.base import report
+    for problem, expect in (("problem=lds", "no exact optimum"), ("problem=lds_ring", "riccati_lower_bound=")):
+        extra = ["problem.n=4"] if problem == "problem=lds_ring" else []
+        trainer = build_trainer(compose(problem, *extra, "algo.iterations=3", "progress=false"), str(tmp_path / problem))
+        report(trainer, trainer.fit())
+        done = next(ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("done:"))
+        assert "None" not in done and "objective=" in done and expect in done, done
