@@ -79,7 +79,8 @@ def resume_argv(argv: list[str]) -> list[str]:
         ckpt = load_checkpoint(path)
         new = [a for a in argv[1:] if not a.startswith("-") and "=" in a and not a.startswith("resume=")
                and not _key(a).startswith("hydra.")]
-        changed = [o for o in new if _key(o) in _GROUPS]
+        # naming the checkpoint's own option again is harmless; another one is not
+        changed = [o for o in new if _key(o) in _GROUPS and o not in ckpt.get("overrides", [])]
         if changed:
             raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
     mine = {_key(o) for o in new}

@@ -15,6 +15,7 @@ import time
 from typing import Iterable, Iterator, TypeVar
 
 log = logging.getLogger("nmdp_torch")
+LINE_AT_LEAST_EVERY_S = 60.0
 T = TypeVar("T")
 
 
@@ -70,7 +71,7 @@ class RunLogger:
         self.start_step = int(start_step)
         self.total = total
         self._writer = None
-        self._t0 = time.perf_counter()
+        self._t0 = self._last_line = time.perf_counter()
         self._bar = None
         if self.progress and (bar if bar is not None else _is_terminal()):
             from tqdm import tqdm
@@ -117,9 +118,13 @@ class RunLogger:
         if self._bar is not None:
             self._bar.set_postfix_str(body, refresh=False)
             self._bar.update(step - self._bar.n)
-        if step % self.log_every == 0 or step == total or step == self.start_step + 1:
+        now = time.perf_counter()
+        # every log_every iterations, and at least once a minute when iterations are slow
+        if (step % self.log_every == 0 or step == total or step == self.start_step + 1
+                or now - self._last_line >= LINE_AT_LEAST_EVERY_S):
+            self._last_line = now
             head = f"[{step}/{total}]" if total else f"[{step}]"
-            line = f"{head} {eta_text(step, self.start_step, total, time.perf_counter() - self._t0)}  {body}"
+            line = f"{head} {eta_text(step, self.start_step, total, now - self._t0)}  {body}"
             if self._bar is None:
                 say(line)
             else:

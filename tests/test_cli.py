@@ -188,7 +188,9 @@ def test_resume_is_named_configured_and_logged_as_the_run_it_continues(cli, tmp_
     trainer.fit()
     assert _scalar_steps(tmp_path / "old" / "tensorboard") == list(range(1, 9))
 
-    r = cli("train.py", f"resume={tmp_path / 'old' / 'at4.pt'}", "algo.iterations=10", "progress=false")
+    # naming the checkpoint's own formulation again is allowed (another one is refused, above)
+    r = cli("train.py", f"resume={tmp_path / 'old' / 'at4.pt'}", "formulation=ihd", "algo.iterations=10",
+            "progress=false")
     assert r.returncode == 0, r.stderr
     runs = glob.glob(str(tmp_path / "outputs" / "train" / "*" / "*"))
     assert len(runs) == 1 and os.path.basename(os.path.dirname(runs[0])) == "grid-ihd-actor_critic"
@@ -307,7 +309,7 @@ def test_damaged_npz_files_say_what_is_wrong(tmp_path):
         assert message in str(e.value) and str(tmp_path / name) in str(e.value), str(e.value)
 
 
-def test_progress_bar_on_a_terminal_and_lines_with_eta_otherwise(tmp_path, capsys, caplog):
+def test_progress_bar_on_a_terminal_and_lines_with_eta_otherwise(tmp_path, capsys, caplog, monkeypatch):
     import logging
 
     from nmdp_torch.logger import RunLogger, progress
@@ -319,6 +321,14 @@ def test_progress_bar_on_a_terminal_and_lines_with_eta_otherwise(tmp_path, capsy
     err = capsys.readouterr().err
     assert "10/10" in err and "objective=0.1" in err and "it/s" in err     # tqdm's bar, with its ETA
     assert "[5/10] elapsed" in caplog.text and "[10/10] elapsed" in caplog.text   # the log keeps lines
+    # not a terminal, slow iterations: a line at least every LINE_AT_LEAST_EVERY_S, not only every log_every
+    import nmdp_torch.logger as logger_module
+    monkeypatch.setattr(logger_module, "LINE_AT_LEAST_EVERY_S", 0.0)
+    slow = RunLogger(str(tmp_path / "slow"), log_every=100, total=3, bar=False, keys=("objective",))
+    for step in (1, 2, 3):
+        slow.log({"objective": 1.0}, step)
+    slow.close()
+    assert [ln.split("]")[0] for ln in capsys.readouterr().err.splitlines()] == ["[1/3", "[2/3", "[3/3"]
     assert sum(1 for _ in progress(range(4), 4, "evaluation", every_s=0.0)) == 4
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("evaluation")]
     assert lines == [f"evaluation: {i}/4, " + lines[i - 1].split(", ", 1)[1] for i in (1, 2, 3)]

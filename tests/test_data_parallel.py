@@ -45,7 +45,7 @@ FAMILIES = {
 
 POOLED = {f"pooled_{algo}": ["problem=pendulum", "problem.horizon=20", "algo.iterations=3", f"algo={algo}",
                               "algo.baseline=none", "algo.num_rollouts=8", "algo.ls_rollouts=4"]
-          for algo in ("nmdp_reinforce", "gauss_newton")}
+          for algo in ("nmdp_reinforce", "gauss_newton", "pi2")}
 
 
 @pytest.fixture
@@ -76,7 +76,8 @@ def test_every_trainer_family_agrees_across_two_ranks_and_matches_the_pooled_bat
         assert results[name]["iterations"] >= 2, name
     # where the estimator makes it exact, two ranks equal one process on their pooled batch:
     # baseline=none makes the mean of the ranks' mean gradients the pooled mean gradient;
-    # Gauss–Newton solves with the pooled H; the CRN line search pools its candidates' means
+    # Gauss–Newton solves with the pooled H, PI² weighs the pooled batch; the CRN line search
+    # pools its candidates' means
     for name, overrides in POOLED.items():
         assert results[name]["status"] == "ok", results[name]
         parallel = torch.load(out / f"{name}.pt", weights_only=True)[0]["policy.theta"]
