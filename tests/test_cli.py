@@ -210,7 +210,6 @@ def test_resume_with_fewer_iterations_than_done_is_one_line_and_leaves_nothing(c
 
 
 def test_every_numeric_schema_field_has_a_range():
-    import dataclasses
     import typing
 
     from nmdp_torch.config import GROUPS, EvaluateConfig, TrainConfig

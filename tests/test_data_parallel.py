@@ -13,7 +13,6 @@ import pytest
 import torch
 
 from conftest import ROOT, compose
-from nmdp_torch import distributed
 from nmdp_torch.trainers import build_trainer
 
 
