@@ -9,6 +9,7 @@ defaults:
   - critic: lstd
   - algo: actor_critic
   - problem: grid
+  - override hydra/help: train
   - _self_
 
 seed: 0
@@ -18,6 +19,15 @@ hydra:
     dir: outputs/train/${problem.name}-${formulation.name}-${algo.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}
+    # job folders named by what the job changed: 0_formulation=fe,seed=0
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  # Python logging (our progress lines, library warnings) goes to the run folder's train.log
+  # only; the console gets the same lines from the program itself
+  job_logging:
+    root:
+      handlers: [file]
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [resume, problem.path]   # paths would make nested folders

@@ -4,34 +4,95 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import sys
 
 import torch
-from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from . import distributed
+from . import config, distributed
 from .checkpoint import load_checkpoint, write_json
+from .config.validate import validate
 from .errors import NonFiniteError, UserError
+from .logger import say
 from .seeding import seed_everything
 
 
+#: what Hydra (and our log) put in a run folder before any work: a folder holding only these
+#: is removed when the run fails validation, so bad input leaves nothing behind
+_BOOKKEEPING = {".hydra", "train.log", "evaluate.log"}
+
+
 @contextlib.contextmanager
-def user_errors():
+def user_errors(run_dir: str | None = None):
     """Bad input ends the program with one line on stderr and exit status 2 (1 for NaN)."""
     try:
         yield
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
+        _remove_if_unused(run_dir)
         sys.exit(2)
-    except NonFiniteError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (NonFiniteError, distributed.OutOfSyncError) as e:
+        say(f"error: {e}")        # kept in the run's log: the run folder has a story to tell
         sys.exit(1)
+
+
+def _remove_if_unused(run_dir: str | None) -> None:
+    if not run_dir or not os.path.isdir(run_dir) or os.path.realpath(run_dir) == os.path.realpath(os.getcwd()):
+        return
+    if set(os.listdir(run_dir)) <= _BOOKKEEPING:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        # and the name folders above it that held only this run (outputs/train/<name>/)
+        parent, cwd = os.path.dirname(os.path.abspath(run_dir)), os.path.realpath(os.getcwd())
+        for _ in range(3):
+            if os.path.realpath(parent) == cwd or not parent.startswith(cwd) or os.listdir(parent):
+                break
+            os.rmdir(parent)
+            parent = os.path.dirname(parent)
 
 
 def _run_dir() -> str:
     return HydraConfig.get().runtime.output_dir
+
+
+_GROUPS = ("problem", "formulation", "policy", "critic", "algo")
+
+
+def _key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def resume_argv(argv: list[str]) -> list[str]:
+    """``train.py resume=CKPT [overrides]`` → the checkpoint's own overrides, then the command's.
+
+    Done before Hydra composes the config, so the resumed run is named, configured and saved
+    (``.hydra/config.yaml``) as the run it continues, not as the default config. Changing a
+    config group is refused: the checkpoint's state belongs to its groups."""
+    resume = [a for a in argv[1:] if a.startswith("resume=")]
+    if not resume or "," in resume[-1] or any(a in ("-h", "--help", "--hydra-help") for a in argv):
+        return argv
+    path = resume[-1].split("=", 1)[1]
+    if path in ("", "null"):
+        return argv
+    with user_errors():
+        ckpt = load_checkpoint(path)
+        new = [a for a in argv[1:] if not a.startswith("-") and "=" in a and not a.startswith("resume=")
+               and not _key(a).startswith("hydra.")]
+        # naming the checkpoint's own option again is harmless; another one is not
+        changed = [o for o in new if _key(o) in _GROUPS and o not in ckpt.get("overrides", [])]
+        if changed:
+            raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
+    mine = {_key(o) for o in new}
+    saved = [o for o in ckpt.get("overrides", []) if _key(o) not in mine]
+    return [argv[0], *saved, *argv[1:]]
+
+
+def _check_same_groups(cfg: DictConfig, saved: DictConfig) -> None:
+    changed = [f"{g}={cfg[g].name} (checkpoint: {g}={saved[g].name})" for g in _GROUPS
+               if str(config.value(cfg[g].name)) != str(config.value(saved[g].name))]
+    if changed:
+        raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
 
 
 def _setup(cfg: DictConfig) -> None:
@@ -39,44 +100,36 @@ def _setup(cfg: DictConfig) -> None:
     seed_everything(int(cfg.seed))
 
 
-def resumed_config(cfg: DictConfig) -> tuple[DictConfig, dict, list[str]]:
-    """The checkpoint's config with this command's overrides on top, composed (and so
-    type-checked) by Hydra again."""
-    ckpt = load_checkpoint(cfg.resume)
-    saved = OmegaConf.create(ckpt["config"])
-    new = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]
-    groups = {"problem", "formulation", "policy", "critic", "algo"}
-    changed = [o for o in new if o.split("=", 1)[0].lstrip("+~") in groups]
-    if changed:
-        raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
-    overrides = list(ckpt.get("overrides", [])) + new + [f"resume={cfg.resume}"]
-    try:
-        composed = compose(config_name="train", overrides=overrides)
-    except Exception:  # config files moved since the checkpoint: fall back to the saved YAML
-        composed = OmegaConf.merge(saved, OmegaConf.from_dotlist(new))
-        composed.resume = cfg.resume
-    return composed, ckpt, overrides
-
-
 def run_train(cfg: DictConfig) -> dict:
     from .trainers import build_trainer
     from .trainers.base import report
 
-    with user_errors():
+    run_dir = _run_dir()
+    with user_errors(run_dir):
+        validate(cfg)                              # every range, before any work
         distributed.init()
+        # one run folder: each rank's Hydra named its own by its clock; rank 0's is the run's
+        main_dir = distributed.broadcast_from_main(run_dir)
+        if main_dir != run_dir:
+            _remove_if_unused(run_dir)
+            run_dir = main_dir
         ckpt = None
-        overrides = [o for o in HydraConfig.get().overrides.task]
+        # train.py put the checkpoint's overrides first (resume_argv), so cfg is the resumed run's
+        overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]
         if cfg.resume:
-            cfg, ckpt, overrides = resumed_config(cfg)
+            ckpt = load_checkpoint(cfg.resume)
+            _check_same_groups(cfg, OmegaConf.create(ckpt["config"]))
         _setup(cfg)
-        run_dir = _run_dir()
         trainer = build_trainer(cfg, run_dir)      # builds and validates the problem
-        if distributed.is_main():
-            print(f"run dir: {run_dir}", file=sys.stderr)
-        trainer.overrides = [o for o in overrides if not o.startswith("resume=")]
+        trainer.overrides = overrides
         if ckpt is not None:
+            trainer.check_resumable(ckpt)
             trainer.restore(ckpt)
-            print(f"resumed from {cfg.resume} at iteration {trainer.iteration}", file=sys.stderr)
+            trainer.resumed_from = str(cfg.resume)
+        if distributed.is_main():
+            say(f"run dir: {run_dir}")
+            if ckpt is not None:
+                say(f"resumed from {cfg.resume} at iteration {trainer.iteration}")
         metrics = trainer.fit()
         report(trainer, metrics)
         return metrics
@@ -85,7 +138,8 @@ def run_train(cfg: DictConfig) -> dict:
 def run_evaluate(cfg: DictConfig) -> dict:
     from .trainers import build_trainer
 
-    with user_errors():
+    with user_errors(_run_dir()):
+        validate(cfg)
         ckpt = load_checkpoint(cfg.checkpoint)
         train_cfg = OmegaConf.create(ckpt["config"])
         torch.set_num_threads(max(1, int(cfg.num_threads)))
@@ -99,9 +153,9 @@ def run_evaluate(cfg: DictConfig) -> dict:
         write_json(path, metrics)
         for k, v in metrics.items():
             if isinstance(v, (int, float)):
-                print(f"{k}: {v:.6g}" if isinstance(v, float) else f"{k}: {v}", file=sys.stderr)
-        print(f"metrics: {path}", file=sys.stderr)
+                say(f"{k}: {v:.6g}" if isinstance(v, float) else f"{k}: {v}")
+        say(f"metrics: {path}")
         for f in sorted(os.listdir(out_dir)):
             if f.endswith((".png", ".gif", ".mp4")):
-                print(f"figure:  {os.path.join(out_dir, f)}", file=sys.stderr)
+                say(f"figure:  {os.path.join(out_dir, f)}")
         return metrics

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
 from typing import Any
 
@@ -28,8 +27,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from .. import distributed
 from ..checkpoint import save_checkpoint, write_json
-from ..errors import NonFiniteError
-from ..logger import RunLogger
+from ..errors import ConfigError, NonFiniteError
+from ..logger import RunLogger, say
 
 
 class Trainer:
@@ -47,6 +46,7 @@ class Trainer:
         self.samples = 0            # environment transitions used so far (this worker)
         self.wall_time_s = 0.0      # training time before this process (resume)
         self.overrides: list[str] = []
+        self.resumed_from: str | None = None   # the checkpoint this run continues, if any
         self.rank, self.world_size = distributed.world()
 
     # ------------------------------------------------------------ to implement
@@ -69,12 +69,19 @@ class Trainer:
         """Parameters checked for NaN after every step."""
         return []
 
+    def named_parameters(self) -> list[tuple[str, torch.Tensor]]:
+        """Parameters with names, for the per-iteration data-parallel agreement check."""
+        return [(f"parameter {i}", p) for i, p in enumerate(self.parameters())]
+
     def should_stop(self, scalars: dict[str, float]) -> bool:
         return False
 
     @property
     def total_iterations(self) -> int:
         return int(self.cfg.algo.iterations)
+
+    #: the config key that sets total_iterations (named in errors)
+    iterations_key = "algo.iterations"
 
     # ------------------------------------------------------------ the loop
     @property
@@ -98,21 +105,33 @@ class Trainer:
         self.wall_time_s = float(ckpt["wall_time_s"])
         torch.set_rng_state(ckpt["torch_rng"])
 
+    def check_resumable(self, ckpt: dict[str, Any]) -> None:
+        """A resumed run must ask for at least the iterations the checkpoint has done."""
+        done = int(ckpt["iteration"])
+        if self.total_iterations < done:
+            raise ConfigError(f"{self.iterations_key} gives {self.total_iterations} iterations, but the "
+                              f"checkpoint has done {done}: ask for more to continue the run")
+
     def _elapsed(self) -> float:
         return time.perf_counter() - self._t0 if hasattr(self, "_t0") else 0.0
 
     def fit(self) -> dict[str, Any]:
         cfg = self.cfg
-        logger = RunLogger(self.run_dir, enabled=self.rank == 0, log_every=cfg.log_every,
-                           progress=cfg.progress, keys=self.progress_keys)
-        self._t0 = time.perf_counter()
         total = self.total_iterations
+        logger = RunLogger(self.run_dir, enabled=self.rank == 0, log_every=cfg.log_every,
+                           progress=cfg.progress, keys=self.progress_keys, start_step=self.iteration,
+                           total=total)
+        if self.resumed_from:
+            logger.continue_from(os.path.dirname(os.path.abspath(self.resumed_from)))
+        self._t0 = time.perf_counter()
         try:
             while self.iteration < total:
                 it = self.iteration
                 scalars = self.train_step(it)
                 self._check_finite(it, scalars)
                 self.iteration = it + 1
+                # every rank must have taken the same step: stop at the first one that did not
+                distributed.check_in_sync(self.named_parameters(), self.iteration)
                 scalars = {**scalars, "samples": float(self.samples),
                            "wall_time_s": self.wall_time_s + self._elapsed()}
                 logger.log(scalars, self.iteration, total)
@@ -121,7 +140,7 @@ class Trainer:
                     self.save()
                 if stop:
                     break
-            distributed.check_in_sync(self.parameters())
+            logger.close()      # the bar ends before a long final evaluation shows its own progress
             self.save()
             metrics = {**self.final_metrics(), "iterations": self.iteration,
                        "samples": self.samples * self.world_size,
@@ -146,10 +165,16 @@ def report(trainer: Trainer, metrics: dict[str, Any]) -> None:
     if trainer.rank != 0:
         return
     d = trainer.run_dir
-    keys = [k for k in ("objective", "optimum", "relative_gap", "noiseless_cost") if k in metrics]
+    # what is known: an LDS without an exact optimum reports its Riccati bound instead of None
+    keys = [k for k in ("objective", "optimum", "relative_gap", "riccati_lower_bound", "gap_to_riccati",
+                        "noiseless_cost", "cost_over_optimum")
+            if metrics.get(k) is not None
+            and not (k in ("riccati_lower_bound", "gap_to_riccati") and metrics.get("optimum") is not None)]
     summary = "  ".join(f"{k}={metrics[k]:.6g}" if isinstance(metrics[k], float) else f"{k}={metrics[k]}"
                         for k in keys)
-    print(f"done: {summary}", file=sys.stderr)
-    print(f"tensorboard: tensorboard --logdir {os.path.join(d, 'tensorboard')}", file=sys.stderr)
-    print(f"checkpoint:  {trainer.checkpoint_path}", file=sys.stderr)
-    print(f"metrics:     {os.path.join(d, 'metrics.json')}", file=sys.stderr)
+    if "optimum" in metrics and metrics["optimum"] is None and "riccati_lower_bound" not in metrics:
+        summary += "  (no exact optimum is known for this problem)"
+    say(f"done: {summary}")
+    say(f"tensorboard: tensorboard --logdir {os.path.join(d, 'tensorboard')}")
+    say(f"checkpoint:  {trainer.checkpoint_path}")
+    say(f"metrics:     {os.path.join(d, 'metrics.json')}")
