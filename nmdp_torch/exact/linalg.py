@@ -142,7 +142,9 @@ class SparseSystem:
             self._absA = abs(self.A)
         absA = self._absA.T if transpose else self._absA
         x = None if x0 is None else np.asarray(x0, dtype=np.float64)
-        for accel in ("bicgstab", "gmres"):
+        # a short unpreconditioned run is a probe (does it converge at all?): BiCGSTAB only;
+        # AMG may also try GMRES
+        for accel in (("bicgstab",) if backend == "krylov" else ("bicgstab", "gmres")):
             with np.errstate(all="ignore"):
                 x = ml.solve(b, x0=x, tol=1e-14, maxiter=200, accel=accel)
             # normwise in the max norm, against the size of the terms that cancel

@@ -13,7 +13,10 @@ formulation also has a log-space Newton solver, *soft policy iteration*: evaluat
 current tilted policy exactly (a sparse linear solve in v, no exponentials), re-tilt P0 by
 exp(−ḡ v), repeat. It is Newton's method on the log-space Bellman equation and converges
 in a handful of iterations. ``solve`` uses the z-space form where z is representable and
-polishes with Newton steps until the Bellman residual is below ``tol``.
+polishes with Newton steps until the Bellman residual is below ``tol``; above 2000 states it
+first tries ordered Gauss–Seidel sweeps in log space (:mod:`.sweeping`, docs/MATH.md §2b),
+which need no linear algebra. Whatever the route, the answer returned has been verified by
+the Bellman residual of the v returned, or :class:`NumericalError` is raised.
 """
 
 from __future__ import annotations
