@@ -26,6 +26,11 @@ def make_cfg(*overrides):
         return compose("train", overrides=["problem=pendulum", "progress=false", *overrides])
 
 
+def compose_task(task, *overrides):
+    with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
+        return compose("train", overrides=[f"problem={task}", "progress=false", *overrides])
+
+
 def test_problem_pendulum_picks_its_defaults():
     cfg = make_cfg()
     assert cfg.algo.name == "nmdp_reinforce" and cfg.policy.name == "rbf"
@@ -45,6 +50,8 @@ def test_problem_pendulum_picks_its_defaults():
     ["algo=reinforce"],
     ["algo=nmdp_reinforce", "policy=pendulum_mlp"],
     ["algo=pi2", "policy=pendulum_mlp"],
+    ["algo=pi2", "algo.form=reference", "policy=pendulum_mlp"],   # the Jacobian form, any policy
+    ["algo=nmdp_reinforce", "policy=mujoco_mlp", "problem.actuator=tanh"],
 ])
 def test_every_algorithm_takes_finite_steps(tmp_path, overrides):
     cfg = make_cfg(*overrides, "algo.num_rollouts=8", "algo.iterations=2", "algo.ls_rollouts=2",
@@ -69,8 +76,8 @@ def test_every_algorithm_takes_finite_steps(tmp_path, overrides):
 def test_bad_configs_fail_with_one_line_errors(tmp_path):
     with pytest.raises(ConfigError, match="formulation=fh"):
         build_trainer(make_cfg("formulation=fe"), str(tmp_path))
-    with pytest.raises(ConfigError, match="policy=rbf"):
-        build_trainer(make_cfg("algo=pi2", "algo.form=reference", "policy=pendulum_mlp"), str(tmp_path))
+    with pytest.raises(ConfigError, match="2-D state"):      # the RBF grid is laid over (α, ω)
+        build_trainer(compose_task("cartpole", "policy=rbf"), str(tmp_path))
     with pytest.raises(ConfigError, match="num_rollouts"):
         build_trainer(make_cfg("algo.num_rollouts=1"), str(tmp_path))
     with pytest.raises(ConfigError, match="sigma"):

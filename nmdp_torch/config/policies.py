@@ -66,6 +66,17 @@ class PendulumMLPPolicyConfig:
     activation: Activation = Activation.tanh
 
 
+@dataclass
+class MuJoCoMLPPolicyConfig:
+    """Any MuJoCo model: an MLP on the observation built from the model (hinge angles as cos/sin,
+    slides raw, velocities / vel_scale), m outputs squashed into the command bounds."""
+    name: str = "mujoco_mlp"
+    hidden: List[int] = field(default_factory=lambda: [32, 32])
+    activation: Activation = Activation.tanh
+    vel_scale: float = 8.0
+    time_varying: bool = False            # t/T as an extra input
+
+
 SCHEMAS = {
     "table": TablePolicyConfig,
     "mlp": MLPPolicyConfig,
@@ -73,4 +84,5 @@ SCHEMAS = {
     "gains": GainsPolicyConfig,
     "rbf": RBFPolicyConfig,
     "pendulum_mlp": PendulumMLPPolicyConfig,
+    "mujoco_mlp": MuJoCoMLPPolicyConfig,
 }

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import List, Optional
+from typing import Any, List, Optional
 
 from omegaconf import MISSING
 
@@ -100,6 +100,29 @@ class LDSFileProblemConfig:
     path: str = MISSING                   # a .npz in the format of docs/lds.md
 
 
+class Actuator(StrEnum):
+    linear = "linear"     # applied input u = command + ε (control-affine)
+    tanh = "tanh"         # u = u_max tanh((command + ε)/u_max): a smoothly saturating motor
+
+
+@dataclass
+class MuJoCoProblemConfig:
+    """Any MuJoCo model as a finite-horizon NMDP (README "MuJoCo tasks"); the shipped tasks
+    (cartpole, acrobot, arm2) are configs of this schema."""
+    name: str = "mujoco"
+    model: str = MISSING                  # an MJCF path, or a shipped model name (nmdp_torch/assets/mujoco)
+    cost: str = MISSING                   # FILE.py:function or package.module:function, cost(qpos, qvel, ctrl)
+    terminal_cost: Optional[str] = None   # ... terminal_cost(qpos, qvel)
+    horizon: int = 100                    # T steps
+    sigma: Any = 0.5                      # actuator noise ε ~ N(0, σ²/dt): one value or one per actuator
+    init_qpos: Optional[List[float]] = None   # start state (default: the model's qpos0) ...
+    init_qvel: Optional[List[float]] = None   # ... and velocity (default: zero)
+    actuator: Actuator = Actuator.linear
+    u_max: Any = None                     # actuator=tanh: the saturation (default: the ctrlrange bound)
+    dt: Optional[float] = None            # override the model's timestep
+    nthread: int = 0                      # MuJoCo rollout threads (0: the calling thread)
+
+
 @dataclass
 class PendulumProblemConfig:
     """The MuJoCo pendulum swing-up (finite horizon; docs/pendulum.md)."""
@@ -112,6 +135,7 @@ class PendulumProblemConfig:
     alpha0: float = 0.0                   # start: hanging down, at rest
     omega0: float = 0.0
     nthread: int = 0                      # MuJoCo rollout threads (0: the calling thread)
+    actuator: Actuator = Actuator.linear  # tanh: applied torque u_max tanh((u_c + ε)/u_max)
 
 
 @dataclass
@@ -136,5 +160,6 @@ SCHEMAS = {
     "lds_ring": LDSRingProblemConfig,
     "lds_file": LDSFileProblemConfig,
     "pendulum": PendulumProblemConfig,
+    "mujoco": MuJoCoProblemConfig,
     "pendulum_lmdp": PendulumLMDPProblemConfig,
 }

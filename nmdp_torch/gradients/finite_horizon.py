@@ -167,3 +167,36 @@ def pi2_reference_direction(basis: torch.Tensor, noise: torch.Tensor, cost_to_go
     g_bar = (P.unsqueeze(-1) * basis).sum(0)                                  # (T, B)
     w = (T - torch.arange(T, dtype=basis.dtype)).unsqueeze(1) * g_bar
     return (w * dtheta_t).sum(0) / w.sum(0).clamp_min(torch.finfo(basis.dtype).tiny)
+
+
+def pi2_reference_direction_general(jacobian: torch.Tensor, noise: torch.Tensor, cost_to_go: torch.Tensor,
+                                    h: float = 10.0) -> torch.Tensor:
+    """PI², reference form, for any differentiable policy with m inputs and shared θ (MATH.md §3).
+
+    ``jacobian`` (K, T, m, P): g_{t,k} = ∂u_c/∂θ at (x_{t,k}, t); ``noise`` (K, T, m): ε_{t,k};
+    ``cost_to_go`` (K, T). The same steps as :func:`pi2_reference_direction` with the basis
+    activations replaced by the policy's Jacobian:
+
+    * P_{t,k} = softmax_k(−h (S_{t,k} − min_k S_{t,k}) / (max_k − min_k));
+    * the input noise as the minimum-norm parameter perturbation δθ_{t,k} = gᵀ (g gᵀ)⁻¹ ε
+      (for m = 1: g ε/(gᵀg), the reference form's projection);
+    * δθ_t = Σ_k P_{t,k} δθ_{t,k}, averaged over t with weights (T − t) ḡ_{t,j},
+      ḡ_{t,j} = Σ_k P_{t,k} Σ_i |g_{t,k,i,j}| (the activation of parameter j; for the RBF
+      policy, whose activations are positive, the reference form's own weighting).
+
+    Returns the update to *add* to θ (P,).
+    """
+    K, T, m, Pn = jacobian.shape
+    lo = cost_to_go.min(0, keepdim=True).values
+    hi = cost_to_go.max(0, keepdim=True).values
+    span = torch.where(hi - lo > 0, hi - lo, torch.ones_like(hi))
+    P = torch.softmax(-h * (cost_to_go - lo) / span, 0)                            # (K, T)
+    G = jacobian @ jacobian.transpose(-1, -2)                                        # (K, T, m, m)
+    tiny = torch.finfo(jacobian.dtype).eps * G.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-300)
+    G = G + tiny[..., None, None] * torch.eye(m, dtype=jacobian.dtype)
+    z = torch.linalg.solve(G, noise.unsqueeze(-1)).squeeze(-1)                      # (K, T, m)
+    delta = (jacobian * z.unsqueeze(-1)).sum(-2)                                      # (K, T, P)
+    dtheta_t = (P.unsqueeze(-1) * delta).sum(0)                                      # (T, P)
+    g_bar = (P.unsqueeze(-1) * jacobian.abs().sum(-2)).sum(0)                        # (T, P)
+    w = (T - torch.arange(T, dtype=jacobian.dtype)).unsqueeze(1) * g_bar
+    return (w * dtheta_t).sum(0) / w.sum(0).clamp_min(torch.finfo(jacobian.dtype).tiny)

@@ -1,4 +1,9 @@
-"""Finite-horizon policy search on the pendulum: Algorithm 1 and its rivals (MATH.md §3).
+"""Finite-horizon policy search on any MuJoCo NMDP: Algorithm 1 and its rivals (docs/MATH.md §3).
+
+The problem is a :class:`~nmdp_torch.problems.mujoco_nmdp.MuJoCoNMDP` (``problem=mujoco``, the
+shipped tasks, or ``problem=pendulum``), the policy a
+:class:`~nmdp_torch.policies.state.StatePolicy` on x = (qpos, qvel); commands, inputs and
+noise are (k, T, m), m actuators.
 
 One loop (paper §5.1's protocol), one method per algorithm for the update *direction*:
 
@@ -28,12 +33,11 @@ from omegaconf import DictConfig
 from .. import distributed
 from ..config import value
 from ..errors import ConfigError
-from ..exact.pendulum_dp import load_reference
-from ..gradients.finite_horizon import (cost_to_go, pi2_reference_direction,
+from ..gradients.finite_horizon import (cost_to_go, pi2_reference_direction, pi2_reference_direction_general,
                                         remark1_reinforce_surrogate, theorem1_surrogate,
                                         theorem2_gauss_newton_step, theorem4_pi2_paper_direction)
-from ..policies.rbf import build_pendulum_policy
-from ..problems.pendulum import PendulumProblem, Trajectory
+from ..policies.state import PendulumStatePolicy, build_state_policy
+from ..problems.mujoco_nmdp import MJTrajectory, MuJoCoNMDP, build_mujoco_problem
 from ..seeding import generator
 from .base import Trainer
 
@@ -41,14 +45,15 @@ from .base import Trainer
 @dataclass
 class Batch:
     """k noisy rollouts and what every estimator reads from them."""
-    traj: Trajectory
-    torque: torch.Tensor       # (k, T) applied torque, recovered from the states
+    traj: MJTrajectory
+    applied: torch.Tensor      # (k, T, m) applied input, recovered from the states
     step_cost: torch.Tensor    # (k, T) ℓ_t
+    final_cost: torch.Tensor | None   # (k,) ℓ_f(x_T), or None
     cost: torch.Tensor         # (k,)   S(X)
 
 
 class FiniteHorizonTrainer(Trainer):
-    problems = ("pendulum",)
+    problems = ("pendulum", "mujoco")
     formulations = ("fh",)
     progress_keys = ("noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s")
 
@@ -62,11 +67,8 @@ class FiniteHorizonTrainer(Trainer):
             raise ConfigError("line search needs ls_candidates >= 1, ls_factor > 1, initial_step > 0, "
                               "0 <= ls_grow <= ls_candidates")
         self.algo = a.name
-        self.problem = PendulumProblem.from_config(cfg.problem)
-        self.policy = build_pendulum_policy(cfg.policy, self.problem, generator(cfg.seed, "init"))
-        if self.algo == "pi2" and value(a.form) == "reference" and not hasattr(self.policy, "command_jacobian"):
-            raise ConfigError("algo=pi2 algo.form=reference needs basis activations: use policy=rbf "
-                              "(or algo.form=paper, which works with any policy)")
+        self.problem = build_mujoco_problem(cfg.problem)
+        self.policy = build_state_policy(cfg.policy, self.problem, generator(cfg.seed, "init"))
         if self.algo == "pi2" and a.lam is not None and not a.lam > 0:
             raise ConfigError(f"algo.lam must be positive (or null for the min–max rule), got {a.lam}")
         if self.algo == "gauss_newton" and not a.damping > 0:
@@ -75,7 +77,7 @@ class FiniteHorizonTrainer(Trainer):
         self.step_size = float(a.initial_step)
         self.noiseless_cost = self.current_noiseless_cost()
         self.noisy_cost = float("nan")
-        self.reference = load_reference(self.problem)
+        self.reference = load_problem_reference(cfg.problem, self.problem)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -97,65 +99,75 @@ class FiniteHorizonTrainer(Trainer):
         if self.algo == "reinforce":
             action_noise = self.problem.sample_noise(gen, k, std=self.policy_noise)
         traj = self.problem.rollout(self.policy.command_fn(), noise, action_noise=action_noise)
-        torque = self.problem.recover_torque(traj.alpha, traj.omega)
-        step_cost = self.problem.step_costs(traj.alpha, torque)
-        return Batch(traj, torque, step_cost, step_cost.sum(1))
+        applied = self.problem.recover(traj)
+        step_cost = self.problem.step_costs(traj.qpos, traj.qvel, applied)
+        final = self.problem.final_costs(traj.qpos, traj.qvel)
+        cost = step_cost.sum(1) + (0.0 if final is None else final)
+        return Batch(traj, applied, step_cost, final, cost)
 
     @property
-    def policy_noise(self) -> float:
-        """REINFORCE's σ_π (torque units)."""
+    def policy_noise(self) -> torch.Tensor:
+        """REINFORCE's σ_π (m,) (input units): the system's σ/√dt unless algo.policy_noise is set."""
         s = self.cfg.algo.policy_noise
-        return self.problem.noise_std if s is None else float(s)
+        return self.problem.noise_std if s is None else torch.full((self.problem.m,), float(s), dtype=torch.float64)
 
     def commands(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """(θ_rows, u_c): k copies of θ as one leaf (k, P), and the commands u_c(x_t, t) (k, T)
+        """(θ_rows, u_c): k copies of θ as one leaf (k, P), and the commands u_c(x_t, t) (k, T, m)
         of rollout k computed with copy k, so that ∂/∂θ_rows gives per-rollout gradients
         and their sum over rows the batch gradient."""
-        k, T = batch.torque.shape
+        k, T, _ = batch.applied.shape
         rows = self.theta.detach().expand(k, -1).clone().requires_grad_(True)
         t = torch.arange(T).expand(k, T)
-        u_c = self.policy.command(batch.traj.alpha[:, :T], batch.traj.omega[:, :T], t, theta=rows)
+        u_c = self.policy.command(batch.traj.state[:, :T], t, theta=rows)
         return rows, u_c
 
     def theorem1_gradient(self, rows, log_prob, batch, retain_graph=False) -> torch.Tensor:
         a = self.cfg.algo
-        surrogate = theorem1_surrogate(log_prob, batch.step_cost, baseline=value(a.baseline),
-                                       causal=bool(a.causal))
+        surrogate = theorem1_surrogate(log_prob, batch.step_cost, batch.final_cost,
+                                       baseline=value(a.baseline), causal=bool(a.causal))
         return torch.autograd.grad(surrogate, rows, retain_graph=retain_graph)[0].sum(0)
 
     # ------------------------------------------------------------------ the algorithms
     def nmdp_reinforce_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
         """Algorithm 1: d = −g, g the Theorem 1 estimate from the recovered noise."""
         rows, u_c = self.commands(batch)
-        log_prob = self.problem.log_prob(u_c, batch.torque)
+        log_prob = self.problem.log_prob(u_c, batch.applied)
         return -self.theorem1_gradient(rows, log_prob, batch), {}
 
     def gauss_newton_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
         """Theorem 2: d = −(H + λI)⁻¹ g, H = E[S ∇logΠ(X) ∇logΠ(X)ᵀ] from per-rollout scores."""
         rows, u_c = self.commands(batch)
-        log_prob = self.problem.log_prob(u_c, batch.torque)
+        log_prob = self.problem.log_prob(u_c, batch.applied)
         g = self.theorem1_gradient(rows, log_prob, batch, retain_graph=True)
         scores = torch.autograd.grad(log_prob.sum(), rows)[0]            # (k, P) ∇log Π(X_k)
         step, lam = theorem2_gauss_newton_step(scores, batch.cost, g, float(self.cfg.algo.damping))
         return -step, {"damping": lam}
 
     def pi2_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
-        """PI²: paper form Var(ε) Σ_k w_k ∇logΠ(X_k) (Theorem 3/4), or the reference form."""
+        """PI²: paper form Σ_k w_k Σ_t (∂u_c/∂θ)ᵀ ε_{t,k} (= Var(ε) Σ_k w_k ∇logΠ(X_k) for one noise
+        variance, Theorem 3/4), or the reference form."""
         a = self.cfg.algo
+        k, T, m = batch.applied.shape
+        eps = (self.problem.unapply(batch.applied) - batch.traj.command).detach()   # recovered ε
         if value(a.form) == "paper":
             rows, u_c = self.commands(batch)
-            scores = torch.autograd.grad(self.problem.log_prob(u_c, batch.torque).sum(), rows)[0]
+            # per-rollout Var(ε)-scaled scores Σ_t (∂u_c/∂θ)ᵀ ε_t (per-actuator variances allowed)
+            scores = torch.autograd.grad((u_c * eps).sum(), rows)[0]
             S = batch.cost
             lam = float(a.lam) if a.lam is not None else max(float(S.max() - S.min()), 1e-12) / float(a.h)
-            d = theorem4_pi2_paper_direction(scores, S, lam, self.problem.noise_std ** 2)
+            d = theorem4_pi2_paper_direction(scores, S, lam, 1.0)
             return d, {"temperature": lam}
-        T = batch.torque.shape[1]
-        t = torch.arange(T).expand_as(batch.torque)
+        t = torch.arange(T).expand(k, T)
+        ctg = cost_to_go(batch.step_cost, batch.final_cost)
+        state = batch.traj.state[:, :T]
         with torch.no_grad():
-            basis = self.policy.command_jacobian(batch.traj.alpha[:, :T], batch.traj.omega[:, :T], t)
-            eps = batch.torque - batch.traj.command                       # recovered ε
-            d = pi2_reference_direction(basis, eps, cost_to_go(batch.step_cost), h=float(a.h),
-                                        time_invariant=not self.policy.time_varying)
+            if isinstance(self.policy, PendulumStatePolicy) and hasattr(self.policy.inner, "command_jacobian"):
+                basis = self.policy.basis_jacobian(state, t)              # RBF: the block in use
+                d = pi2_reference_direction(basis, eps[..., 0], ctg, h=float(a.h),
+                                            time_invariant=not self.policy.per_step_blocks)
+            else:
+                basis = self.policy.command_jacobian(state, t)           # (k, T, m, P)
+                d = pi2_reference_direction_general(basis, eps, ctg, h=float(a.h))
         return d.reshape(-1), {}
 
     def reinforce_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
@@ -163,9 +175,9 @@ class FiniteHorizonTrainer(Trainer):
         a = self.cfg.algo
         rows, u_c = self.commands(batch)
         var = self.policy_noise ** 2
-        log_pi = -0.5 * (batch.traj.action - u_c) ** 2 / var - 0.5 * math.log(2 * math.pi * var)
-        surrogate = remark1_reinforce_surrogate(log_pi, batch.step_cost, baseline=value(a.baseline),
-                                                causal=bool(a.causal))
+        log_pi = (-0.5 * (batch.traj.action - u_c) ** 2 / var - 0.5 * torch.log(2 * math.pi * var)).sum(-1)
+        surrogate = remark1_reinforce_surrogate(log_pi, batch.step_cost, batch.final_cost,
+                                                baseline=value(a.baseline), causal=bool(a.causal))
         return -torch.autograd.grad(surrogate, rows)[0].sum(0), {}
 
     # ------------------------------------------------------------------ the step
@@ -195,7 +207,7 @@ class FiniteHorizonTrainer(Trainer):
             m = int(a.ls_rollouts)
             noise = self.problem.sample_noise(generator(self.cfg.seed, "linesearch", self.rank, iteration), m)
             params = torch.cat([theta.unsqueeze(0), candidates]).repeat_interleave(m, 0)
-            traj = self.problem.rollout(self.policy.command_fn(params), noise.repeat(n + 1, 1))
+            traj = self.problem.rollout(self.policy.command_fn(params), noise.repeat(n + 1, 1, 1))
             mean = self.problem.cost(traj).view(n + 1, m).mean(1)
             current, costs, used = float(mean[0]), mean[1:], (n + 1) * m * T
         best = int(torch.argmin(costs))
@@ -215,7 +227,7 @@ class FiniteHorizonTrainer(Trainer):
         direction, info = self.direction_fn(batch)
         direction = direction.detach()
         distributed.all_reduce_mean([direction])
-        steps = batch.torque.numel()
+        steps = batch.applied.shape[0] * batch.applied.shape[1]
         if value(self.cfg.algo.linesearch) != "none":
             step, used = self.line_search(direction, iteration)
             steps += used
@@ -249,13 +261,59 @@ class FiniteHorizonTrainer(Trainer):
         self.noisy_cost = float(state["noisy_cost"])
 
     def evaluate(self, eval_cfg: DictConfig, out_dir: str) -> dict[str, Any]:
+        return evaluate_state_policy(self.cfg, self.problem, self.policy, eval_cfg, out_dir, self.reference,
+                                     title=f"{self.algo}, {self.policy.describe()}, iteration {self.iteration}")
+
+
+def load_problem_reference(problem_cfg, problem: MuJoCoNMDP) -> dict | None:
+    """The known optimum of the noiseless cost: the pendulum's DP reference, or a shipped
+    trajectory-optimisation reference (:mod:`nmdp_torch.exact.trajopt`) of matching settings."""
+    if problem.name == "pendulum":
+        if problem.actuator != "linear":
+            return None
+        from ..exact.pendulum_dp import load_reference
+        from ..problems.pendulum import PendulumProblem
+        return load_reference(PendulumProblem.from_config(problem_cfg))
+    from ..exact.trajopt import load_reference
+    return load_reference(problem)
+
+
+def evaluate_state_policy(cfg, problem: MuJoCoNMDP, policy, eval_cfg, out_dir: str, reference, title: str):
+    """What ``evaluate.py`` reports: the pendulum's figure and animation for problem=pendulum,
+    else the noiseless cost, the noisy cost ± s.e. and a plot of qpos/inputs against time."""
+    if problem.name == "pendulum":
+        from ..problems.pendulum import PendulumProblem
         from ..problems.pendulum_viz import evaluate_pendulum
+        pend = PendulumProblem.from_config(cfg.problem)
+        fn = lambda a, w, t: policy.command(torch.stack([a, w], -1), t)[..., 0]
         field = None
-        if not self.policy.time_varying:
-            field = lambda a, w: self.policy.command(a, w, 0).detach()
-        return evaluate_pendulum(self.problem, self.policy.command_fn(), eval_cfg, out_dir,
-                                 reference=self.reference, field_fn=field,
-                                 title=f"{self.algo}, {self.policy.describe()}, iteration {self.iteration}")
+        if not policy.time_varying:
+            field = lambda a, w: policy.command(torch.stack([a, w], -1), 0)[..., 0].detach()
+        if problem.actuator != "linear":      # the pendulum figure assumes the linear actuator
+            return _evaluate_generic(problem, policy, eval_cfg, out_dir, reference, title)
+        return evaluate_pendulum(pend, fn, eval_cfg, out_dir, reference=reference, field_fn=field, title=title)
+    return _evaluate_generic(problem, policy, eval_cfg, out_dir, reference, title)
+
+
+def _evaluate_generic(problem: MuJoCoNMDP, policy, eval_cfg, out_dir: str, reference, title: str) -> dict:
+    import os
+
+    from ..problems.mujoco_viz import plot_rollouts
+    os.makedirs(out_dir, exist_ok=True)
+    clean = problem.rollout(policy.command_fn(), k=1)
+    noiseless = float(problem.cost(clean)[0])
+    n = int(eval_cfg.num_rollouts)
+    noisy = problem.rollout(policy.command_fn(), problem.sample_noise(generator(int(eval_cfg.seed), "eval"), n))
+    costs = problem.cost(noisy)
+    se = float(costs.std(unbiased=True) / math.sqrt(n)) if n > 1 else float("nan")
+    out = {"noiseless_cost": noiseless, "noisy_cost": float(costs.mean()), "noisy_cost_se": se, "num_rollouts": n}
+    if reference is not None:
+        out["optimum"] = float(reference["J_star"])
+        out["cost_over_optimum"] = noiseless / out["optimum"]
+    png = os.path.join(out_dir, f"{problem.model_name}.png")
+    plot_rollouts(png, problem, clean, noisy, title=title)
+    out["figure"] = png
+    return out
 
 
 def pendulum_metrics(noiseless_cost: float, reference: dict | None, env_steps: int, **extra) -> dict:

@@ -1,11 +1,13 @@
-"""PPO on the pendulum: torchrl's ``ClipPPOLoss`` with a ``Collector`` over :class:`PendulumEnv`.
+"""PPO on any MuJoCo NMDP: torchrl's ``ClipPPOLoss`` with a ``Collector`` over
+:class:`~nmdp_torch.problems.mujoco_env.MuJoCoEnv` (the pendulum included).
 
 The peer a user would pick instead of NMDP-REINFORCE, on the same world and cost
 (reward = −ℓ_t per step) and, by default, the same number of environment steps as the default
 ``algo=nmdp_reinforce`` run. The actor is the *same* policy class and the same random initial
-θ as the finite-horizon trainers (``policy=rbf|pendulum_mlp``): its command u_c = u_max
-tanh(raw_θ(x, t)/u_max) is the median of PPO's TanhNormal(loc = raw_θ/u_max, σ) on
-[−u_max, u_max]; σ is learned. The reported ``noiseless_cost`` is that command's noiseless rollout.
+θ as the finite-horizon trainers (``policy=mujoco_mlp|rbf|pendulum_mlp``): its command
+u_c = c + h tanh(raw_θ(x, t)/h) (c, h the centre and half-width of the command box; the
+pendulum's u_max tanh(raw/u_max)) is the median of PPO's TanhNormal(loc = raw_θ/h, σ) on the
+box; σ is learned (one per actuator). The reported ``noiseless_cost`` is that command's noiseless rollout.
 
 One iteration = one Collector batch (num_envs whole episodes), GAE advantages (γ = 1: the
 finite-horizon sum, time t/T in the critic's input), ``epochs`` passes of shuffled minibatches.
@@ -23,37 +25,39 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from ..errors import ConfigError
-from ..exact.pendulum_dp import load_reference
-from ..policies.rbf import build_pendulum_policy
-from ..problems.pendulum import PendulumProblem
-from ..problems.pendulum_env import PendulumEnv
+from ..policies.state import build_state_policy
+from ..problems.mujoco_env import MuJoCoEnv
+from ..problems.mujoco_nmdp import build_mujoco_problem
 from ..seeding import derive_seed, generator
 from .base import Trainer
-from .finite_horizon import pendulum_metrics
+from .finite_horizon import evaluate_state_policy, load_problem_reference, pendulum_metrics
 
 
 class GaussianHead(nn.Module):
-    """(state, time) -> (loc, scale) of PPO's pre-tanh Gaussian: loc = raw_θ(x, t)/u_max."""
+    """(state, time) -> (loc, scale) of PPO's pre-tanh Gaussian: loc = raw_θ(x, t)/h, h the
+    half-width of each actuator's command box."""
 
-    def __init__(self, policy, init_log_std: float):
+    def __init__(self, policy, half_width: torch.Tensor, init_log_std: float):
         super().__init__()
         self.policy = policy
-        self.log_std = nn.Parameter(torch.tensor(float(init_log_std), dtype=torch.float64))
+        self.register_buffer("half_width", half_width.clone())
+        self.log_std = nn.Parameter(torch.full((policy.m,), float(init_log_std), dtype=torch.float64)
+                                    if policy.m > 1 else torch.tensor(float(init_log_std), dtype=torch.float64))
 
     def forward(self, state: torch.Tensor, time: torch.Tensor):
         shape = state.shape[:-1]
         t = torch.round(time.reshape(-1) * self.policy.horizon).long().reshape(1, -1)
-        raw = self.policy.raw(self.policy.theta.unsqueeze(0), state[..., 0].reshape(1, -1),
-                              state[..., 1].reshape(1, -1), t).reshape(*shape, 1)
-        return raw / self.policy.u_max, self.log_std.exp().expand_as(raw)
+        raw = self.policy.raw(self.policy.theta.unsqueeze(0), state.reshape(1, -1, state.shape[-1]),
+                              t if self.policy.time_varying else None).reshape(*shape, self.policy.m)
+        return raw / self.half_width, self.log_std.exp().expand_as(raw)
 
 
 class Critic(nn.Module):
-    """V(observation, t/T): an MLP on (cos α, sin α, ω/8, t/T)."""
+    """V(observation, t/T): an MLP on the problem's observation (the pendulum: cos α, sin α, ω/8) and t/T."""
 
-    def __init__(self, hidden):
+    def __init__(self, hidden, observation_size: int = 3):
         super().__init__()
-        sizes = [4, *hidden]
+        sizes = [observation_size + 1, *hidden]
         layers = []
         for i, o in zip(sizes[:-1], sizes[1:]):
             layers += [nn.Linear(i, o, dtype=torch.float64), nn.Tanh()]
@@ -65,7 +69,7 @@ class Critic(nn.Module):
 
 
 class PPOTrainer(Trainer):
-    problems = ("pendulum",)
+    problems = ("pendulum", "mujoco")
     formulations = ("fh",)
     progress_keys = ("noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s")
 
@@ -77,23 +81,26 @@ class PPOTrainer(Trainer):
         from torchrl.objectives.value import GAE
 
         a = cfg.algo
-        self.problem = PendulumProblem.from_config(cfg.problem)
+        self.problem = build_mujoco_problem(cfg.problem)
         T = self.problem.horizon
         if a.frames_per_batch % (a.num_envs * T) != 0:
             raise ConfigError(f"algo.frames_per_batch ({a.frames_per_batch}) must be a multiple of "
                               f"num_envs × horizon ({a.num_envs} × {T}): whole episodes per batch")
         if a.frames_per_batch % a.minibatch != 0:
             raise ConfigError("algo.frames_per_batch must be a multiple of algo.minibatch")
-        self.policy = build_pendulum_policy(cfg.policy, self.problem, generator(cfg.seed, "init"))
-        self.env = PendulumEnv(self.problem, num_envs=int(a.num_envs))
-        self.head = GaussianHead(self.policy, a.init_log_std)
-        u = self.problem.u_max
+        self.policy = build_state_policy(cfg.policy, self.problem, generator(cfg.seed, "init"))
+        p = self.problem
+        if not (torch.isfinite(p.ctrl_low).all() and torch.isfinite(p.ctrl_high).all()):
+            raise ConfigError("algo=ppo needs a bounded command (ctrlrange on every actuator, or problem.u_max)")
+        self.env = MuJoCoEnv(p, num_envs=int(a.num_envs), vel_scale=float(cfg.policy.get("vel_scale", 8.0)))
+        self.head = GaussianHead(self.policy, (p.ctrl_high - p.ctrl_low) / 2, a.init_log_std)
+        lo, hi = (p.ctrl_low, p.ctrl_high) if p.m > 1 else (float(p.ctrl_low[0]), float(p.ctrl_high[0]))
         self.actor = ProbabilisticActor(
             TensorDictModule(self.head, in_keys=["state", "time"], out_keys=["loc", "scale"]),
             in_keys=["loc", "scale"], distribution_class=TanhNormal,
-            distribution_kwargs={"low": -u, "high": u}, return_log_prob=True, spec=self.env.action_spec)
+            distribution_kwargs={"low": lo, "high": hi}, return_log_prob=True, spec=self.env.action_spec)
         torch.manual_seed(derive_seed(cfg.seed, "critic"))
-        self.critic = ValueOperator(Critic(list(a.critic_hidden)), in_keys=["observation", "time"])
+        self.critic = ValueOperator(Critic(list(a.critic_hidden), p.observation_size), in_keys=["observation", "time"])
         self.advantage = GAE(gamma=float(a.gamma), lmbda=float(a.gae_lambda), value_network=self.critic,
                              average_gae=False)
         self.loss = ClipPPOLoss(self.actor, self.critic, clip_epsilon=float(a.clip),
@@ -104,7 +111,7 @@ class PPOTrainer(Trainer):
                                    total_frames=-1, reset_at_each_iter=True,
                                    auto_register_policy_transforms=False)
         self._batches = iter(self.collector)
-        self.reference = load_reference(self.problem)
+        self.reference = load_problem_reference(cfg.problem, self.problem)
         self.noiseless_cost = float(self.problem.noiseless_costs(self.policy.command_fn())[0])
         self.noisy_cost = float("nan")
 
@@ -145,7 +152,7 @@ class PPOTrainer(Trainer):
         return {"noiseless_cost": self.noiseless_cost, "noisy_cost": self.noisy_cost,
                 "grad_norm": sum(norms) / len(norms), "step_size": float(a.lr),
                 "steps_per_s": steps / max(time.perf_counter() - t0, 1e-9),
-                "policy_std": float(self.head.log_std.detach().exp())}
+                "policy_std": float(self.head.log_std.detach().exp().mean())}
 
     def final_metrics(self) -> dict[str, Any]:
         return pendulum_metrics(self.noiseless_cost, self.reference, self.samples * self.world_size,
@@ -163,12 +170,7 @@ class PPOTrainer(Trainer):
         self.noisy_cost = float(state["noisy_cost"])
 
     def evaluate(self, eval_cfg: DictConfig, out_dir: str) -> dict[str, Any]:
-        from ..problems.pendulum_viz import evaluate_pendulum
-        field = None
-        if not self.policy.time_varying:
-            field = lambda a, w: self.policy.command(a, w, 0).detach()
-        out = evaluate_pendulum(self.problem, self.policy.command_fn(), eval_cfg, out_dir,
-                                reference=self.reference, field_fn=field,
-                                title=f"ppo, {self.policy.describe()}, iteration {self.iteration}")
-        out["policy_std"] = float(self.head.log_std.detach().exp())
+        out = evaluate_state_policy(self.cfg, self.problem, self.policy, eval_cfg, out_dir, self.reference,
+                                    title=f"ppo, {self.policy.describe()}, iteration {self.iteration}")
+        out["policy_std"] = float(self.head.log_std.detach().exp().mean())
         return out

@@ -1,0 +1,3 @@
+defaults:
+  - /schema/policy@_here_: mujoco_mlp
+  - _self_

@@ -1,0 +1,14 @@
+# @package _global_
+# Acrobot swing-up, torque at the elbow only (nmdp_torch/assets/mujoco/acrobot.xml): a config of problem=mujoco.
+defaults:
+  - /schema/problem@problem: mujoco
+  - override /formulation: fh
+  - override /policy: mujoco_mlp
+  - override /critic: none
+  - override /algo: nmdp_reinforce
+  - _self_
+
+problem:
+  model: acrobot
+  cost: nmdp_torch.problems.tasks:acrobot_swing_up
+  horizon: 150

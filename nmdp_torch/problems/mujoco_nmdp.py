@@ -1,0 +1,565 @@
+"""Any MuJoCo model as a finite-horizon Noise-Action MDP (docs/MATH.md §3; README "MuJoCo tasks").
+
+The world (``problem=mujoco``, and the shipped configs ``problem=pendulum|cartpole|acrobot|arm2``):
+
+* state x = (qpos, qvel) of an MJCF model made of hinge and slide joints (n = nq + nv = 2 nv);
+  dt is the model's ``timestep`` (or ``problem.dt``);
+* applied input u = command + ε per actuator, ε ~ N(0, σ²/dt) (``problem.sigma``: one value or
+  one per actuator), the pendulum's convention; with ``problem.actuator=tanh`` the applied input
+  is u_max·tanh((command + ε)/u_max), a smoothly saturating motor (not control-affine, still an
+  NMDP: ε ↦ x' stays one-to-one);
+* the model's ``ctrlrange`` (or ``problem.u_max``) bounds the *command* (the policy squashes into
+  it); MuJoCo's own clamping of ``ctrl`` is switched off (``mjDSBL_CLAMPCTRL``), so the noise is
+  never clipped and the transition density stays exact;
+* S(X) = Σ_{t<T} dt·cost(q_t, v_t, u_t) + terminal_cost(q_T, v_T), the user's torch functions;
+* ε is recovered from (x_t, x_{t+1}) alone by MuJoCo's discrete-time inverse dynamics
+  (``mj_inverse`` with ``mjENBL_INVDISCRETE``, exact for the Euler and implicit integrators):
+  the generalised force that produced v_{t+1} is B u (B = the constant actuator moment × gain,
+  nv × m), so u = B⁺ f for any m ≤ nv (under-actuated included; the unactuated rows of f are
+  zero up to round-off, see :meth:`MuJoCoNMDP.recover`).
+
+What the recovery cannot handle exactly is refused with one line (:func:`check_model`):
+RK4 or other integrators, ball/free joints, joint limits, contacts, equality constraints,
+friction loss, actuators with activation dynamics, non-fixed gains, bias terms or
+non-joint transmissions, more actuators than degrees of freedom.
+
+log Π_θ(x'|x) is written as the Gaussian log-density of the recovered ε; the Jacobian
+|∂ε/∂x'| of the change of variables depends on (x, x') only, never on θ, so it is left out
+(every estimator uses ∇_θ log Π only; MATH.md §3).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import math
+import os
+import sys
+from dataclasses import dataclass
+from functools import partial
+from importlib import resources
+from typing import Callable, Optional, Sequence
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+import torch
+
+from ..errors import ConfigError, UserError
+
+D = torch.float64
+_FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+_CTRL = mujoco.mjtState.mjSTATE_CTRL.value
+_INTEGRATORS = {mujoco.mjtIntegrator.mjINT_EULER: "Euler",
+                mujoco.mjtIntegrator.mjINT_IMPLICIT: "implicit",
+                mujoco.mjtIntegrator.mjINT_IMPLICITFAST: "implicitfast"}
+
+#: the command function the rollout engine calls: (state (k, n), t) -> command (k, m)
+StateCommandFn = Callable[[torch.Tensor, int], torch.Tensor]
+
+
+# ---------------------------------------------------------------------- loading
+def shipped_model_path(name: str) -> Optional[str]:
+    """``nmdp_torch/assets/mujoco/<name>.xml`` (or ``assets/<name>.xml``) if it ships, else None."""
+    root = resources.files("nmdp_torch") / "assets"
+    for p in (root / "mujoco" / f"{name}.xml", root / f"{name}.xml"):
+        if p.is_file():
+            return str(p)
+    return None
+
+
+def load_mjcf(model: str) -> mujoco.MjModel:
+    """An MjModel from an MJCF path or a shipped model name, or a one-line :class:`UserError`."""
+    path = shipped_model_path(model) if os.sep not in model and not model.endswith(".xml") else None
+    path = path or os.path.expanduser(model)
+    if not os.path.isfile(path):
+        raise UserError(f"problem.model: no MJCF file {model!r} (give a path to an .xml or a shipped "
+                        f"model: {', '.join(shipped_models())})")
+    try:
+        return mujoco.MjModel.from_xml_path(path)
+    except Exception as e:  # MuJoCo's parser: ValueError with a multi-line message
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise UserError(f"problem.model: MuJoCo cannot load {path}: {first}") from None
+
+
+def shipped_models() -> list[str]:
+    root = resources.files("nmdp_torch") / "assets" / "mujoco"
+    return sorted(["pendulum"] + [p.name[:-4] for p in root.iterdir() if p.name.endswith(".xml")])
+
+
+def check_model(model: mujoco.MjModel) -> None:
+    """Refuse, in one line, what inverse-dynamics noise recovery cannot handle exactly."""
+    integ = mujoco.mjtIntegrator(model.opt.integrator)
+    if integ not in _INTEGRATORS:
+        raise UserError(f"problem.model: integrator {integ.name[6:]} is not supported: the noise is "
+                        f"recovered by discrete-time inverse dynamics, exact only for "
+                        f"{', '.join(_INTEGRATORS.values())}")
+    for j in range(model.njnt):
+        jt = mujoco.mjtJoint(model.jnt_type[j])
+        if jt not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            raise UserError(f"problem.model: joint {_name(model, mujoco.mjtObj.mjOBJ_JOINT, j)} is "
+                            f"{jt.name[6:].lower()}: only hinge and slide joints are supported")
+        if model.jnt_limited[j]:
+            raise UserError(f"problem.model: joint {_name(model, mujoco.mjtObj.mjOBJ_JOINT, j)} has a range "
+                            f"limit (a constraint force): not supported; penalise the range in the cost")
+    if model.neq:
+        raise UserError("problem.model: equality constraints are not supported")
+    if model.ntendon and model.tendon_limited.any():
+        raise UserError("problem.model: limited tendons are not supported")
+    if (model.dof_frictionloss > 0).any():
+        raise UserError("problem.model: dof friction loss (a constraint force) is not supported")
+    if not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT and _can_collide(model):
+        raise UserError("problem.model: contacts are enabled and geoms can collide: not supported "
+                        "(add <flag contact=\"disable\"/> to <option>, or contype=\"0\" conaffinity=\"0\")")
+    if model.nu == 0:
+        raise UserError("problem.model: the model has no actuators")
+    if model.nu > model.nv:
+        raise UserError(f"problem.model: {model.nu} actuators > {model.nv} degrees of freedom: the noise "
+                        f"cannot be recovered from the states")
+    for a in range(model.nu):
+        name = _name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)
+        if model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE:
+            raise UserError(f"problem.model: actuator {name} has activation dynamics: not supported")
+        if model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED:
+            raise UserError(f"problem.model: actuator {name} has a state-dependent gain: not supported")
+        if model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE:
+            raise UserError(f"problem.model: actuator {name} has a bias term (position/velocity servo): "
+                            f"not supported, use <motor>")
+        if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
+            raise UserError(f"problem.model: actuator {name} does not act on a joint: not supported")
+
+
+def _name(model, obj, i) -> str:
+    return mujoco.mj_id2name(model, obj, i) or f"#{i}"
+
+
+def _can_collide(model) -> bool:
+    ct, ca = model.geom_contype, model.geom_conaffinity
+    for i in range(model.ngeom):
+        for j in range(i + 1, model.ngeom):
+            if (ct[i] & ca[j]) or (ct[j] & ca[i]):
+                if model.geom_bodyid[i] != model.geom_bodyid[j]:
+                    return True
+    return model.npair > 0
+
+
+def load_function(spec: str, what: str = "problem.cost") -> Callable:
+    """``FILE.py:function`` or ``package.module:function`` -> the callable, or a one-line error."""
+    if not isinstance(spec, str) or ":" not in spec:
+        raise UserError(f"{what}={spec!r}: expected FILE.py:function or package.module:function")
+    where, fn = spec.rsplit(":", 1)
+    try:
+        if where.endswith(".py"):
+            path = os.path.expanduser(where)
+            if not os.path.isfile(path):
+                raise UserError(f"{what}: no file {where}")
+            name = "nmdp_user_cost_" + str(abs(hash(os.path.abspath(path))))
+            spec_ = importlib.util.spec_from_file_location(name, path)
+            module = importlib.util.module_from_spec(spec_)
+            spec_.loader.exec_module(module)
+        else:
+            module = importlib.import_module(where)
+    except UserError:
+        raise
+    except Exception as e:
+        raise UserError(f"{what}: cannot import {where}: {type(e).__name__}: {e}".splitlines()[0]) from None
+    f = getattr(module, fn, None)
+    if not callable(f):
+        raise UserError(f"{what}: {where} has no function {fn!r}")
+    return f
+
+
+# ---------------------------------------------------------------------- trajectories
+@dataclass
+class MJTrajectory:
+    """k rollouts of T steps of a MuJoCo NMDP. float64 CPU tensors."""
+    qpos: torch.Tensor                     # (k, T+1, nq)
+    qvel: torch.Tensor                     # (k, T+1, nv)
+    command: torch.Tensor                  # (k, T, m) the deterministic command u_c = f_θ(x_t, t)
+    applied: torch.Tensor                  # (k, T, m) the input MuJoCo applied
+    noise: torch.Tensor                    # (k, T, m) actuator noise ε drawn by the system
+    action_noise: Optional[torch.Tensor] = None  # (k, T, m) a stochastic policy's own noise
+
+    @property
+    def state(self) -> torch.Tensor:
+        """(k, T+1, n) = (qpos, qvel)."""
+        return torch.cat([self.qpos, self.qvel], -1)
+
+    @property
+    def k(self) -> int:
+        return self.qpos.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.qpos.shape[1] - 1
+
+    @property
+    def action(self) -> torch.Tensor:
+        return self.command if self.action_noise is None else self.command + self.action_noise
+
+
+def _per_actuator(x, m: int, what: str) -> np.ndarray:
+    v = np.atleast_1d(np.asarray(list(x) if isinstance(x, Sequence) or hasattr(x, "__iter__") else x,
+                                 dtype=np.float64))
+    if v.size == 1:
+        v = np.full(m, float(v[0]))
+    if v.shape != (m,):
+        raise ConfigError(f"{what}: one value or one per actuator ({m}), got {v.size}")
+    return v
+
+
+class MuJoCoNMDP:
+    """A MuJoCo model + noise model + cost: rollouts with the policy in the loop, noise recovery,
+    log-densities and costs. Everything the finite-horizon trainers and the EnvBase need."""
+
+    def __init__(self, model: mujoco.MjModel, cost: Callable, *, horizon: int, sigma=0.5,
+                 terminal_cost: Optional[Callable] = None, init_qpos=None, init_qvel=None,
+                 actuator: str = "linear", u_max=None, command_bound=None, dt: Optional[float] = None,
+                 nthread: int = 0, name: str = "mujoco", model_name: str = "model", cost_name: str = ""):
+        check_model(model)
+        if horizon < 1:
+            raise ConfigError(f"problem.horizon must be >= 1, got {horizon}")
+        if dt is not None:
+            if not dt > 0:
+                raise ConfigError(f"problem.dt must be positive, got {dt}")
+            model.opt.timestep = float(dt)
+        # the command is bounded by the policy, the noise is never clipped
+        model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL
+        model.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_INVDISCRETE
+        self.model, self.name, self.model_name, self.cost_name = model, name, model_name, cost_name
+        self.nq, self.nv, self.m = model.nq, model.nv, model.nu
+        self.n = self.nq + self.nv
+        self.dt, self.horizon = float(model.opt.timestep), int(horizon)
+        self.sigma = _per_actuator(sigma, self.m, "problem.sigma")
+        if (self.sigma < 0).any():
+            raise ConfigError(f"problem.sigma must be >= 0, got {self.sigma.tolist()}")
+        if actuator not in ("linear", "tanh"):
+            raise ConfigError(f"problem.actuator={actuator!r} (linear, tanh)")
+        self.actuator = actuator
+        # the command's bounds: problem.u_max / command_bound, else ctrlrange, else none
+        lo = np.where(model.actuator_ctrllimited.astype(bool), model.actuator_ctrlrange[:, 0], -np.inf)
+        hi = np.where(model.actuator_ctrllimited.astype(bool), model.actuator_ctrlrange[:, 1], np.inf)
+        if command_bound is not None:
+            b = _per_actuator(command_bound, self.m, "problem.u_max")
+            lo, hi = -b, b
+        if (hi <= lo).any():
+            raise ConfigError("problem.model: an actuator's ctrlrange is empty")
+        self.ctrl_low, self.ctrl_high = torch.tensor(lo, dtype=D), torch.tensor(hi, dtype=D)
+        if actuator == "tanh":
+            um = (np.maximum(np.abs(lo), np.abs(hi)) if u_max is None
+                  else _per_actuator(u_max, self.m, "problem.u_max"))
+            if not np.isfinite(um).all() or not (um > 0).all():
+                raise ConfigError("problem.actuator=tanh needs a finite u_max > 0 per actuator "
+                                  "(problem.u_max or the model's ctrlrange)")
+            self.u_max = torch.tensor(um, dtype=D)
+        else:
+            self.u_max = None
+        self.init_qpos = self._init(init_qpos, model.qpos0, self.nq, "problem.init_qpos")
+        self.init_qvel = self._init(init_qvel, np.zeros(self.nv), self.nv, "problem.init_qvel")
+        self.cost_fn, self.terminal_fn = cost, terminal_cost
+        self.hinge = self._hinge_mask()
+        # the simulator
+        self.nthread = int(nthread)
+        self._pool = mujoco.rollout.Rollout(nthread=self.nthread)
+        self._data = [mujoco.MjData(model) for _ in range(max(1, self.nthread))]
+        self._inv = mujoco.MjData(model)
+        self.nstate = mujoco.mj_stateSize(model, _FULL)
+        self.iq, self.iv = 1, 1 + self.nq                  # FULLPHYSICS: [time, qpos, qvel, ...]
+        self._models: dict[int, list] = {}
+        self.B = self._input_matrix()                      # (nv, m): generalised force = B u
+        self.B_pinv = torch.linalg.pinv(self.B)
+        self._check_cost()
+
+    # ------------------------------------------------------------------ set-up
+    @staticmethod
+    def _init(x, default, size, what) -> torch.Tensor:
+        v = np.asarray(default if x is None else list(x), dtype=np.float64).reshape(-1)
+        if v.shape != (size,):
+            raise ConfigError(f"{what}: expected {size} values, got {v.size}")
+        return torch.tensor(v, dtype=D)
+
+    def _hinge_mask(self) -> torch.Tensor:
+        """qpos entries that are hinge angles (cos/sin in observations)."""
+        mask = torch.zeros(self.nq, dtype=torch.bool)
+        for j in range(self.model.njnt):
+            if self.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+                mask[self.model.jnt_qposadr[j]] = True
+        return mask
+
+    def _input_matrix(self) -> torch.Tensor:
+        """B (nv, m): qfrc_actuator = B ctrl (joint transmissions, fixed gain, no bias: constant)."""
+        d = mujoco.MjData(self.model)
+        B = np.zeros((self.nv, self.m))
+        for a in range(self.m):
+            d.ctrl[:] = 0
+            d.ctrl[a] = 1.0
+            mujoco.mj_forward(self.model, d)
+            B[:, a] = d.qfrc_actuator
+        if np.linalg.matrix_rank(B) < self.m:
+            raise UserError("problem.model: two actuators drive the same direction: the noise cannot be "
+                            "recovered from the states")
+        return torch.tensor(B, dtype=D)
+
+    def _check_cost(self) -> None:
+        """Call the cost on a (2, 3) batch of start states; one line if it fails or misbehaves."""
+        q = self.init_qpos.expand(2, 3, self.nq).clone()
+        v = self.init_qvel.expand(2, 3, self.nv).clone()
+        u = torch.zeros(2, 3, self.m, dtype=D)
+        for what, fn, args in (("problem.cost", self.cost_fn, (q, v, u)),
+                               ("problem.terminal_cost", self.terminal_fn, (q, v))):
+            if fn is None:
+                continue
+            try:
+                out = fn(*args)
+            except Exception as e:
+                raise UserError(f"{what}: calling it on (qpos, qvel{', ctrl' if len(args) == 3 else ''}) "
+                                f"of shape (2, 3, ·) failed: {type(e).__name__}: {e}".splitlines()[0]) from None
+            if not isinstance(out, torch.Tensor) or tuple(out.shape) != (2, 3):
+                shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+                raise UserError(f"{what}: must return a tensor of the batch shape (2, 3) for inputs of "
+                                f"shape (2, 3, ·), got {shape}")
+            if not torch.isfinite(out).all():
+                raise UserError(f"{what}: returned non-finite values at the start state")
+
+    def settings(self) -> dict:
+        """What the optimum depends on (a reference is matched on this)."""
+        return {"model": self.model_name, "cost": self.cost_name, "dt": self.dt, "horizon": self.horizon,
+                "actuator": self.actuator, "init_qpos": self.init_qpos.tolist(),
+                "init_qvel": self.init_qvel.tolist(),
+                "ctrl_low": self.ctrl_low.tolist(), "ctrl_high": self.ctrl_high.tolist(),
+                "u_max": None if self.u_max is None else self.u_max.tolist()}
+
+    # ------------------------------------------------------------------ observations
+    def observation(self, state: torch.Tensor, vel_scale: float = 8.0) -> torch.Tensor:
+        """(..., n) -> (..., d): hinge angles as (cos, sin), slides raw, velocities / vel_scale."""
+        q, v = state[..., :self.nq], state[..., self.nq:]
+        parts = []
+        for i in range(self.nq):
+            if self.hinge[i]:
+                parts += [torch.cos(q[..., i]), torch.sin(q[..., i])]
+            else:
+                parts.append(q[..., i])
+        parts += [v[..., i] / vel_scale for i in range(self.nv)]
+        return torch.stack(parts, -1)
+
+    @property
+    def observation_size(self) -> int:
+        return int(self.nq + self.hinge.sum() + self.nv)
+
+    # ------------------------------------------------------------------ noise and actuators
+    @property
+    def noise_std(self) -> torch.Tensor:
+        """(m,) standard deviation of ε: σ/√dt."""
+        return torch.tensor(self.sigma / math.sqrt(self.dt), dtype=D)
+
+    def sample_noise(self, generator: torch.Generator, k: int, std=None) -> torch.Tensor:
+        """(k, T, m) Gaussian noise, drawn time-major ((T, k, m), one block of k per step) as the
+        EnvBase does at reset; for m = 1 the same numbers as the pendulum's (T, k) draw."""
+        std = self.noise_std if std is None else torch.as_tensor(std, dtype=D).expand(self.m)
+        return (torch.randn((self.horizon, k, self.m), generator=generator, dtype=D) * std).transpose(0, 1).contiguous()
+
+    def apply(self, pre: torch.Tensor) -> torch.Tensor:
+        """command + ε -> the input MuJoCo applies (identity, or u_max tanh(·/u_max))."""
+        return pre if self.u_max is None else self.u_max * torch.tanh(pre / self.u_max)
+
+    def unapply(self, applied: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`apply`: applied input -> command + ε."""
+        return applied if self.u_max is None else self.u_max * torch.atanh(applied / self.u_max)
+
+    def squash(self, raw: torch.Tensor) -> torch.Tensor:
+        """Map a policy's raw output (..., m) into the command bounds: c + h tanh((raw)/h) (identity
+        where unbounded); c = 0, h = u_max for symmetric bounds (the pendulum's u_max tanh(raw/u_max))."""
+        lo, hi = self.ctrl_low, self.ctrl_high
+        bounded = torch.isfinite(lo) & torch.isfinite(hi)
+        c = torch.where(bounded, (lo + hi) / 2, torch.zeros_like(lo))
+        h = torch.where(bounded, (hi - lo) / 2, torch.ones_like(lo))
+        return torch.where(bounded, c + h * torch.tanh(raw / h), raw)
+
+    # ------------------------------------------------------------------ stepping
+    def models(self, n: int) -> list:
+        if n not in self._models:
+            self._models[n] = [self.model] * n
+        return self._models[n]
+
+    def new_state(self, k: int, qpos=None, qvel=None) -> np.ndarray:
+        s = np.zeros((k, self.nstate))
+        s[:, self.iq:self.iv] = (self.init_qpos if qpos is None else torch.as_tensor(qpos, dtype=D)).numpy()
+        s[:, self.iv:self.iv + self.nv] = (self.init_qvel if qvel is None else torch.as_tensor(qvel, dtype=D)).numpy()
+        return s
+
+    def step_inplace(self, state: np.ndarray, ctrl: np.ndarray, out: np.ndarray) -> None:
+        """``state`` (k, nstate), ``ctrl`` (k, 1, m) → ``out`` (k, 1, nstate), one batched mj_step."""
+        k = state.shape[0]
+        self._pool.rollout(self.models(k), self._data, state, ctrl, skip_checks=True, nstep=1,
+                           control_spec=_CTRL, initial_warmstart=None, state=out,
+                           sensordata=np.empty((k, 1, 0)), chunk_size=None)
+
+    def step(self, qpos: torch.Tensor, qvel: torch.Tensor, applied: torch.Tensor):
+        """One MuJoCo step of a batch (k, ·) under applied inputs (k, m) -> (qpos', qvel')."""
+        k = qpos.shape[0]
+        state = self.new_state(k, qpos, qvel)
+        out = np.empty((k, 1, self.nstate))
+        self.step_inplace(state, np.ascontiguousarray(applied.detach().to(D).reshape(k, 1, self.m).numpy()), out)
+        return (torch.from_numpy(out[:, 0, self.iq:self.iv].copy()),
+                torch.from_numpy(out[:, 0, self.iv:self.iv + self.nv].copy()))
+
+    def open_loop(self, applied: torch.Tensor, qpos0=None, qvel0=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Open-loop rollouts of applied inputs (k, T, m) in one ``mujoco.rollout`` call:
+        qpos (k, T+1, nq), qvel (k, T+1, nv)."""
+        u = torch.as_tensor(applied, dtype=D)
+        k, T, _ = u.shape
+        state = self.new_state(k, qpos0, qvel0)
+        out = np.empty((k, T, self.nstate))
+        self._pool.rollout(self.models(k), self._data, state, np.ascontiguousarray(u.numpy()),
+                           skip_checks=True, nstep=T, control_spec=_CTRL, initial_warmstart=None,
+                           state=out, sensordata=np.empty((k, T, 0)), chunk_size=None)
+        s = torch.cat([torch.from_numpy(state).unsqueeze(1), torch.from_numpy(out)], 1)
+        return s[..., self.iq:self.iv].contiguous(), s[..., self.iv:self.iv + self.nv].contiguous()
+
+    def rollout(self, command_fn: StateCommandFn, noise: Optional[torch.Tensor] = None, *,
+                k: Optional[int] = None, action_noise: Optional[torch.Tensor] = None) -> MJTrajectory:
+        """k closed-loop rollouts stepping together: per time step one torch call of the policy
+        on the (k, n) states and one batched MuJoCo step. ``noise`` (k, T, m) (None: noiseless,
+        give ``k``); ``action_noise`` (k, T, m) is added to the command too (REINFORCE)."""
+        if noise is None:
+            noise = torch.zeros(k or 1, self.horizon, self.m, dtype=D)
+        k, T, m = noise.shape
+        if T != self.horizon or m != self.m:
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected (k, {self.horizon}, {self.m})")
+        extra = noise if action_noise is None else noise + action_noise
+        extra_tm = extra.transpose(0, 1).contiguous()                      # (T, k, m)
+        bufs = [self.new_state(k).reshape(k, 1, self.nstate), np.zeros((k, 1, self.nstate))]
+        views = [torch.from_numpy(b[:, 0, self.iq:self.iv + self.nv]) for b in bufs]
+        ctrl = np.empty((k, 1, m))
+        ctrl_t = torch.from_numpy(ctrl.reshape(k, m))
+        states = torch.empty(T + 1, k, self.n, dtype=D)
+        command = torch.empty(T, k, m, dtype=D)
+        states[0] = views[0]
+        with torch.no_grad():
+            for t in range(T):
+                u_c = command_fn(views[t % 2], t)
+                command[t] = u_c
+                ctrl_t.copy_(self.apply(u_c + extra_tm[t]))
+                self.step_inplace(bufs[t % 2].reshape(k, self.nstate), ctrl, bufs[1 - t % 2])
+                states[t + 1] = views[1 - t % 2]
+        states = states.transpose(0, 1).contiguous()
+        command = command.transpose(0, 1).contiguous()
+        return MJTrajectory(states[..., :self.nq].contiguous(), states[..., self.nq:].contiguous(),
+                            command, self.apply(command + extra), noise, action_noise)
+
+    # ------------------------------------------------------------------ inverse dynamics
+    def generalized_forces(self, qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
+        """f_t (k, T, nv): the generalised force that took v_t to v_{t+1} from q_t (MuJoCo's
+        discrete-time inverse dynamics; what the actuators supplied)."""
+        k, T1, _ = qpos.shape
+        T = T1 - 1
+        q = qpos[:, :T].reshape(-1, self.nq).numpy()
+        v = qvel[:, :T].reshape(-1, self.nv).numpy()
+        acc = ((qvel[:, 1:] - qvel[:, :T]) / self.dt).reshape(-1, self.nv).numpy()
+        out = np.empty((q.shape[0], self.nv))
+        d, model, inverse = self._inv, self.model, mujoco.mj_inverse
+        for i in range(q.shape[0]):
+            d.qpos[:] = q[i]
+            d.qvel[:] = v[i]
+            d.qacc[:] = acc[i]
+            inverse(model, d)
+            out[i] = d.qfrc_inverse
+        return torch.from_numpy(out).reshape(k, T, self.nv)
+
+    def recover(self, traj_or_qpos, qvel: Optional[torch.Tensor] = None, residual: bool = False):
+        """Applied inputs u_t (k, T, m) from a state trajectory alone: u = B⁺ f_t.
+        With ``residual`` also ‖f − B u‖_∞ per transition (zero for a genuine transition)."""
+        qpos = traj_or_qpos
+        if isinstance(traj_or_qpos, MJTrajectory):
+            qpos, qvel = traj_or_qpos.qpos, traj_or_qpos.qvel
+        f = self.generalized_forces(qpos, qvel)
+        u = f @ self.B_pinv.T
+        if residual:
+            return u, (f - u @ self.B.T).abs().amax(-1)
+        return u
+
+    def recover_noise(self, traj: MJTrajectory) -> torch.Tensor:
+        """ε_t (k, T, m) = unapply(u_t) − u_c(x_t, t), u_t recovered from the states."""
+        return self.unapply(self.recover(traj)) - traj.command
+
+    # ------------------------------------------------------------------ densities and costs
+    def log_prob(self, command: torch.Tensor, applied: torch.Tensor) -> torch.Tensor:
+        """log Π_θ(x_{t+1}|x_t, t) up to the θ-independent Jacobian term: Σ_i log N(ε_i; 0, σ_i²/dt),
+        ε = unapply(u) − u_c. ``command`` (k, T, m) carries θ; ``applied`` (k, T, m) is data. (k, T)."""
+        var = self.noise_std ** 2
+        eps = self.unapply(applied) - command
+        return (-0.5 * eps ** 2 / var - 0.5 * torch.log(2 * math.pi * var)).sum(-1)
+
+    def step_costs(self, qpos: torch.Tensor, qvel: torch.Tensor, applied: torch.Tensor) -> torch.Tensor:
+        """ℓ_t = dt·cost(q_t, v_t, u_t), t < T: (k, T)."""
+        T = applied.shape[1]
+        return self.dt * self.cost_fn(qpos[:, :T], qvel[:, :T], applied)
+
+    def final_costs(self, qpos: torch.Tensor, qvel: torch.Tensor) -> Optional[torch.Tensor]:
+        """terminal_cost(q_T, v_T) (k,), or None."""
+        return None if self.terminal_fn is None else self.terminal_fn(qpos[:, -1], qvel[:, -1])
+
+    def trajectory_costs(self, traj: MJTrajectory, applied: Optional[torch.Tensor] = None):
+        """(step costs (k, T), final costs (k,) or None), the applied inputs recovered from the states
+        unless given."""
+        u = self.recover(traj) if applied is None else applied
+        return self.step_costs(traj.qpos, traj.qvel, u), self.final_costs(traj.qpos, traj.qvel)
+
+    def cost(self, traj: MJTrajectory) -> torch.Tensor:
+        """S(X) (k,), a function of the states alone (inputs recovered by inverse dynamics)."""
+        step, final = self.trajectory_costs(traj)
+        return step.sum(1) + (0.0 if final is None else final)
+
+    def noiseless_costs(self, command_fn: StateCommandFn, k: int = 1) -> torch.Tensor:
+        return self.cost(self.rollout(command_fn, k=k))
+
+    def open_loop_cost(self, commands: torch.Tensor) -> torch.Tensor:
+        """S of noiseless open-loop command sequences (k, T, m), replayed through mj_step."""
+        applied = self.apply(torch.as_tensor(commands, dtype=D))
+        qpos, qvel = self.open_loop(applied)
+        S = self.step_costs(qpos, qvel, applied).sum(1)
+        final = self.final_costs(qpos, qvel)
+        return S if final is None else S + final
+
+    def close(self) -> None:
+        self._pool.close()
+
+
+# ---------------------------------------------------------------------- from a config
+def build_mujoco_problem(cfg) -> MuJoCoNMDP:
+    """The problem of a ``conf/problem`` node: ``problem=mujoco`` (and the shipped task configs built
+    on it), or ``problem=pendulum``, which is the shipped pendulum model with its cost and settings."""
+    from ..config import value
+    if cfg.name == "pendulum":
+        from .tasks import pendulum_swing_up
+        if cfg.sigma < 0:
+            raise ConfigError(f"problem.sigma must be >= 0, got {cfg.sigma}")
+        if not cfg.u_max > 0:
+            raise ConfigError(f"problem.u_max must be positive, got {cfg.u_max}")
+        if cfg.control_cost < 0:
+            raise ConfigError(f"problem.control_cost must be >= 0, got {cfg.control_cost}")
+        return MuJoCoNMDP(load_mjcf("pendulum"), partial(pendulum_swing_up, control_cost=float(cfg.control_cost)),
+                          horizon=int(cfg.horizon), sigma=float(cfg.sigma), init_qpos=[float(cfg.alpha0)],
+                          init_qvel=[float(cfg.omega0)], command_bound=float(cfg.u_max), dt=float(cfg.dt),
+                          actuator=str(value(cfg.actuator)),
+                          nthread=int(cfg.nthread), name="pendulum", model_name="pendulum",
+                          cost_name=f"pendulum_swing_up(control_cost={float(cfg.control_cost)})")
+    cost = load_function(cfg.cost, "problem.cost")
+    terminal = None if cfg.terminal_cost is None else load_function(cfg.terminal_cost, "problem.terminal_cost")
+    model = load_mjcf(str(cfg.model))
+    name = os.path.splitext(os.path.basename(str(cfg.model)))[0]
+    return MuJoCoNMDP(model, cost, horizon=int(cfg.horizon), sigma=_opt_list(cfg.sigma),
+                      terminal_cost=terminal, init_qpos=_opt_list(cfg.init_qpos),
+                      init_qvel=_opt_list(cfg.init_qvel), actuator=str(value(cfg.actuator)),
+                      u_max=_opt_list(cfg.u_max), dt=cfg.dt, nthread=int(cfg.nthread),
+                      name=str(cfg.name), model_name=name,
+                      cost_name=f"{cfg.cost}|{cfg.terminal_cost}" if cfg.terminal_cost else str(cfg.cost))
+
+
+def _opt_list(x):
+    if x is None:
+        return None
+    try:
+        return [float(v) for v in x]
+    except TypeError:
+        return float(x)
