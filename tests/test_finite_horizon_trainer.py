@@ -181,3 +181,59 @@ def test_noiseless_line_search_is_monotone_in_the_noiseless_cost(tmp_path):
         costs.append(s["noiseless_cost"])
         assert (s["step_size"] > 0) == (costs[-1] < costs[-2])
     assert all(b <= a for a, b in zip(costs, costs[1:])) and costs[-1] < costs[0]
+
+
+@pytest.mark.parametrize("task", ["cartpole", "arm2"])
+@pytest.mark.parametrize("overrides", [
+    ["algo=nmdp_reinforce"],
+    ["algo=gauss_newton"],
+    ["algo=pi2", "algo.form=paper"],
+    ["algo=pi2", "algo.form=reference"],
+    ["algo=reinforce"],
+    ["algo=nmdp_reinforce", "problem.actuator=tanh", "policy.time_varying=true"],
+])
+def test_every_algorithm_runs_on_mujoco_tasks(tmp_path, task, overrides):
+    """The shipped tasks (cart-pole: under-actuated; arm2: m = 2) with the default MLP policy."""
+    cfg = compose_task(task, *overrides, "algo.num_rollouts=6", "algo.ls_rollouts=2", "problem.horizon=12")
+    trainer = build_trainer(cfg, str(tmp_path))
+    assert trainer.policy.m == trainer.problem.m == (2 if task == "arm2" else 1)
+    for i in range(2):
+        s = trainer.train_step(i)
+        assert all(math.isfinite(v) for v in s.values()), s
+    assert torch.isfinite(trainer.theta).all()
+
+
+@pytest.mark.parametrize("task", ["cartpole", "arm2"])
+def test_ppo_runs_on_mujoco_tasks(tmp_path, task):
+    cfg = compose_task(task, "algo=ppo", "algo.num_envs=4", "algo.frames_per_batch=48", "algo.minibatch=24",
+                       "algo.epochs=1", "algo.env_steps=96", "problem.horizon=12")
+    trainer = build_trainer(cfg, str(tmp_path))
+    m = trainer.fit()
+    assert m["env_steps"] == 96 and m["iterations"] == 2 and math.isfinite(m["noiseless_cost"])
+
+
+def test_user_model_and_cost_file_through_the_cli(tmp_path):
+    """problem=mujoco with the user's own MJCF and cost file; bad inputs give one-line errors."""
+    from conftest import run_cli
+    xml = tmp_path / "slider.xml"
+    xml.write_text("""<mujoco><option timestep="0.05"><flag contact="disable"/></option>
+      <worldbody><body><joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
+      <geom type="box" size=".1 .1 .1" mass="1" contype="0" conaffinity="0"/></body></worldbody>
+      <actuator><motor joint="x" ctrlrange="-2 2"/></actuator></mujoco>""")
+    (tmp_path / "costs.py").write_text("def reach(q, v, u):\n    return (q[..., 0] - 1) ** 2 + 0.01 * u[..., 0] ** 2\n")
+    base = ["problem=mujoco", f"problem.model={xml}", "problem.horizon=20", "problem.sigma=0.3",
+            "algo.iterations=3", "algo.num_rollouts=8", "algo.ls_rollouts=2"]
+    run = tmp_path / "run"
+    r = run_cli("train.py", *base, f"problem.cost={tmp_path / 'costs.py'}:reach", f"hydra.run.dir={run}",
+                cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    metrics = json.loads((run / "metrics.json").read_text())
+    for key in ("noiseless_cost", "env_steps", "iterations", "wall_time_s"):
+        assert key in metrics
+    assert metrics["iterations"] == 3 and metrics["optimum"] is None
+    for over, message in [(f"problem.cost={tmp_path / 'costs.py'}:nope", "has no function 'nope'"),
+                          (f"problem.model={tmp_path / 'none.xml'}", "no MJCF file")]:
+        r = run_cli("train.py", *base, f"problem.cost={tmp_path / 'costs.py'}:reach", over,
+                    f"hydra.run.dir={tmp_path / 'bad'}", cwd=str(tmp_path))
+        last = r.stderr.strip().splitlines()[-1]
+        assert r.returncode == 2 and last.startswith("error: ") and message in last, r.stderr
