@@ -1,5 +1,3 @@
 defaults:
   - /schema/policy@_here_: mlp
   - _self_
-
-hidden: [64, 64]

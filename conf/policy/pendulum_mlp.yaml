@@ -1,5 +1,3 @@
 defaults:
   - /schema/policy@_here_: pendulum_mlp
   - _self_
-
-hidden: [32, 32]

@@ -9,6 +9,7 @@ defaults:
   - _self_
 
 problem:
+  name: acrobot
   model: acrobot
   cost: nmdp_torch.problems.tasks:acrobot_swing_up
   horizon: 150

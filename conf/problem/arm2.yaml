@@ -10,6 +10,7 @@ defaults:
   - _self_
 
 problem:
+  name: arm2
   model: arm2
   cost: nmdp_torch.problems.tasks:arm2_reach
   terminal_cost: nmdp_torch.problems.tasks:arm2_terminal

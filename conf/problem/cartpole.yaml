@@ -9,6 +9,7 @@ defaults:
   - _self_
 
 problem:
+  name: cartpole
   model: cartpole
   cost: nmdp_torch.problems.tasks:cartpole_swing_up
   horizon: 150

@@ -8,8 +8,3 @@ defaults:
   - override /algo: analytic
   - override /policy: gains
   - _self_
-
-problem:
-  x0: 3.0
-  horizon: 10
-  lam: 0.1

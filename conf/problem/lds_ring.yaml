@@ -8,8 +8,3 @@ defaults:
   - override /algo: analytic
   - override /policy: gains
   - _self_
-
-problem:
-  n: 10
-  horizon: 50
-  mask_radius: 1

@@ -10,10 +10,6 @@ defaults:
   - override /algo: candidate_actor_critic
   - _self_
 
-problem:
-  sigma0: 2.0
-  state_cost: 0.3
-
 formulation:
   gamma: 0.99
 

@@ -109,7 +109,7 @@ class Actuator(StrEnum):
 class MuJoCoProblemConfig:
     """Any MuJoCo model as a finite-horizon NMDP (README "MuJoCo tasks"); the shipped tasks
     (cartpole, acrobot, arm2) are configs of this schema."""
-    name: str = "mujoco"
+    name: str = "mujoco"                  # the run's name (a shipped task sets its own)
     model: str = MISSING                  # an MJCF path, or a shipped model name (nmdp_torch/assets/mujoco)
     cost: str = MISSING                   # FILE.py:function or package.module:function, cost(qpos, qvel, ctrl)
     terminal_cost: Optional[str] = None   # ... terminal_cost(qpos, qvel)

@@ -9,9 +9,11 @@ noiseless cost from below. It is found by *shooting*:
   dynamics A_t, B_t = ``mujoco.mjd_transitionFD`` (centred finite differences of mj_step),
   λ_T = ∇Φ(x_T), λ_t = dt ∇_x ℓ_t + A_tᵀ λ_{t+1}, ∇_{c_t} S = (dt ∇_u ℓ_t + B_tᵀ λ_{t+1}) du/dc;
   the cost's own derivatives by torch autograd;
-* L-BFGS-B (scipy) within the command bounds, from many starts (zero, constant, random
-  uniform, random smooth and bang-bang sequences): open-loop starts find local optima, so the
-  number of starts and the number of distinct optima found are reported;
+* iLQR (:func:`ilqr`: the same A_t, B_t, the cost's exact Hessians, commands kept in the box
+  by c = mid + h tanh(w)) from many starts (near zero, constant, random uniform, random smooth
+  and bang-bang sequences), the best few polished by L-BFGS-B shooting with the adjoint
+  gradient within the box: open-loop starts find local optima, so the number of starts and the
+  number of distinct optima found are reported;
 * the best sequence replayed through ``mj_step`` (``mujoco.rollout``) to confirm its cost.
 
     python -m nmdp_torch.exact.trajopt cartpole --starts 32        # writes assets/mujoco/cartpole_reference.json
@@ -76,6 +78,139 @@ def shooting_gradient(problem: MuJoCoNMDP, commands: np.ndarray, eps: float = 1e
     return float(S.detach()), grad
 
 
+class _Squash:
+    """c = mid + h tanh(w) per actuator (bounded commands; identity where unbounded)."""
+
+    def __init__(self, problem: MuJoCoNMDP):
+        lo, hi = problem.ctrl_low.numpy(), problem.ctrl_high.numpy()
+        self.bounded = np.isfinite(lo) & np.isfinite(hi)
+        self.mid = np.where(self.bounded, (lo + hi) / 2, 0.0)
+        self.h = np.where(self.bounded, (hi - lo) / 2, 1.0)
+
+    def c(self, w):
+        return np.where(self.bounded, self.mid + self.h * np.tanh(w), w)
+
+    def w(self, c):
+        z = np.clip((c - self.mid) / self.h, -1 + 1e-9, 1 - 1e-9)
+        return np.where(self.bounded, np.arctanh(z), c)
+
+
+def _rollout(problem: MuJoCoNMDP, d, w, sq, derivatives: bool, x_ref=None, K=None, eps: float = 1e-6):
+    """Simulate T steps from the start with commands c(w_t) (+ K_t (x_t − x_ref_t) if given);
+    returns states (T+1, n), the w used (T, m), and A, B (w.r.t. the applied input) if asked."""
+    model, T, m, nq, nv = problem.model, problem.horizon, problem.m, problem.nq, problem.nv
+    mujoco.mj_resetData(model, d)
+    d.qpos[:] = problem.init_qpos.numpy()
+    d.qvel[:] = problem.init_qvel.numpy()
+    x = np.zeros((T + 1, nq + nv))
+    x[0, :nq], x[0, nq:] = d.qpos, d.qvel
+    ws = np.array(w, dtype=float, copy=True)
+    nx = 2 * nv + model.na
+    A = np.zeros((T, nx, nx)) if derivatives else None
+    B = np.zeros((T, nx, m)) if derivatives else None
+    for t in range(T):
+        if K is not None:
+            ws[t] = w[t] + K[t] @ (x[t] - x_ref[t])
+        c = torch.as_tensor(sq.c(ws[t]), dtype=D)
+        d.ctrl[:] = problem.apply(c).numpy()
+        if derivatives:
+            mujoco.mjd_transitionFD(model, d, eps, True, A[t], B[t], None, None)
+        mujoco.mj_step(model, d)
+        x[t + 1, :nq], x[t + 1, nq:] = d.qpos, d.qvel
+    return x, ws, A, B
+
+
+def _cost_terms(problem: MuJoCoNMDP, sq: _Squash, x: np.ndarray, w: np.ndarray, second: bool):
+    """Total S and, if asked, per-step gradients/Hessians of ℓ_t(x, w) and of Φ(x_T) (torch.func)."""
+    from torch.func import grad, hessian, vmap
+    nq, dt = problem.nq, problem.dt
+    mid, h, bounded = (torch.tensor(a, dtype=D) for a in (sq.mid, sq.h, sq.bounded.astype(float)))
+
+    def step(xt, wt):
+        c = torch.where(bounded > 0, mid + h * torch.tanh(wt), wt)
+        return dt * problem.cost_fn(xt[:nq], xt[nq:], problem.apply(c))
+
+    def final(xT):
+        return problem.terminal_fn(xT[:nq], xT[nq:]) if problem.terminal_fn is not None else (xT * 0).sum()
+
+    X, W = torch.tensor(x, dtype=D), torch.tensor(w, dtype=D)
+    T = W.shape[0]
+    S = float(vmap(step)(X[:T], W).sum() + final(X[T]))
+    if not second:
+        return S, None
+    gx, gw = vmap(grad(step, argnums=(0, 1)))(X[:T], W)
+    H = vmap(hessian(step, argnums=(0, 1)))(X[:T], W)
+    fx, fxx = grad(final)(X[T]), hessian(final)(X[T])
+    return S, (gx.numpy(), gw.numpy(), H[0][0].numpy(), H[1][1].numpy(), H[1][0].numpy(), fx.numpy(), fxx.numpy())
+
+
+def ilqr(problem: MuJoCoNMDP, c0: np.ndarray, iterations: int = 200, tol: float = 1e-9) -> tuple[float, np.ndarray, int]:
+    """iLQR (Gauss–Newton on the dynamics: A_t, B_t from ``mjd_transitionFD``, the cost's exact
+    Hessians) on the bounded commands c = mid + h tanh(w), Levenberg–Marquardt regularised,
+    backtracking on the true cost. Returns (S, commands (T, m), iterations)."""
+    T, m, nv = problem.horizon, problem.m, problem.nv
+    sq = _Squash(problem)
+    d = mujoco.MjData(problem.model)
+    w = sq.w(np.asarray(c0, dtype=float).reshape(T, m))
+    x, w, A, B = _rollout(problem, d, w, sq, True)
+    S, terms = _cost_terms(problem, sq, x, w, True)
+    mu, it = 1e-6, 0
+    for it in range(1, iterations + 1):
+        gx, gw, lxx, lww, lwx, fx, fxx = terms
+        dudw = np.zeros((T, m))
+        for t in range(T):                          # chain rule: the dynamics take the applied input
+            c = torch.as_tensor(sq.c(w[t]), dtype=D).requires_grad_(True)
+            dc = np.where(sq.bounded, sq.h * (1 - np.tanh(w[t]) ** 2), 1.0)
+            du = (1 - (problem.apply(c) / problem.u_max) ** 2).detach().numpy() if problem.u_max is not None else 1.0
+            dudw[t] = dc * du
+        Bw = B[:, :2 * nv, :] * dudw[:, None, :]
+        Ax = A[:, :2 * nv, :2 * nv]
+        while True:
+            Vx, Vxx = fx.copy(), fxx.copy()
+            kk, KK, ok, dV = np.zeros((T, m)), np.zeros((T, m, 2 * nv)), True, 0.0
+            for t in range(T - 1, -1, -1):
+                Qx = gx[t] + Ax[t].T @ Vx
+                Qu = gw[t] + Bw[t].T @ Vx
+                Qxx = lxx[t] + Ax[t].T @ Vxx @ Ax[t]
+                Quu = lww[t] + Bw[t].T @ Vxx @ Bw[t] + mu * np.eye(m)
+                Qux = lwx[t] + Bw[t].T @ Vxx @ Ax[t]
+                try:
+                    L = np.linalg.cholesky(Quu)
+                except np.linalg.LinAlgError:
+                    ok = False
+                    break
+                kk[t] = -np.linalg.solve(Quu, Qu)
+                KK[t] = -np.linalg.solve(Quu, Qux)
+                dV += float(Qu @ kk[t])
+                Vx = Qx + KK[t].T @ Quu @ kk[t] + KK[t].T @ Qu + Qux.T @ kk[t]
+                Vxx = Qxx + KK[t].T @ Quu @ KK[t] + KK[t].T @ Qux + Qux.T @ KK[t]
+                Vxx = (Vxx + Vxx.T) / 2
+            if ok:
+                break
+            mu = max(mu * 10, 1e-6)
+            if mu > 1e10:
+                return S, sq.c(w), it
+        accepted = False
+        for alpha in (1.0, 0.5, 0.25, 0.1, 0.03, 0.01):
+            xn, wn, _, _ = _rollout(problem, d, w + alpha * kk, sq, False, x_ref=x, K=KK)
+            Sn, _ = _cost_terms(problem, sq, xn, wn, False)
+            if Sn < S:
+                accepted = True
+                break
+        if not accepted:
+            mu = max(mu * 10, 1e-6)
+            if mu > 1e10:
+                break
+            continue
+        mu = max(mu / 3, 1e-9)
+        improvement = S - Sn
+        x, w, A, B = _rollout(problem, d, wn, sq, True)
+        S, terms = _cost_terms(problem, sq, x, w, True)
+        if improvement < tol * max(1.0, abs(S)):
+            break
+    return S, sq.c(w), it
+
+
 def _starts(problem: MuJoCoNMDP, n: int, seed: int) -> list[np.ndarray]:
     """n initial command sequences (T, m) within the bounds: zero, then random constant, uniform,
     smooth (a few random sinusoids) and bang-bang ones in turn."""
@@ -85,7 +220,7 @@ def _starts(problem: MuJoCoNMDP, n: int, seed: int) -> list[np.ndarray]:
     hi = np.where(np.isfinite(hi), hi, 10.0)
     rng = np.random.default_rng(seed)
     t = np.arange(T)[:, None] / T
-    out = [np.clip(np.zeros((T, m)), lo, hi)]
+    out = [np.clip(rng.normal(0.0, 0.05, (T, m)) * (hi - lo), lo, hi)]   # near zero (not exactly: an equilibrium)
     kinds = ["uniform", "smooth", "bang", "constant"]
     for i in range(1, n):
         kind = kinds[i % len(kinds)]
@@ -107,9 +242,10 @@ def _starts(problem: MuJoCoNMDP, n: int, seed: int) -> list[np.ndarray]:
     return out
 
 
-def optimise(problem: MuJoCoNMDP, starts: int = 16, seed: int = 0, maxiter: int = 400,
-             progress: bool = False) -> dict:
-    """Multi-start L-BFGS-B shooting; returns the best sequence, its replayed cost and a summary."""
+def optimise(problem: MuJoCoNMDP, starts: int = 16, seed: int = 0, maxiter: int = 300,
+             polish: int = 3, progress: bool = False) -> dict:
+    """Multi-start iLQR, the ``polish`` best then refined by L-BFGS-B shooting in the command
+    box; returns the best sequence, its cost replayed through mj_step, and a summary."""
     from scipy.optimize import minimize
 
     T, m = problem.horizon, problem.m
@@ -119,19 +255,28 @@ def optimise(problem: MuJoCoNMDP, starts: int = 16, seed: int = 0, maxiter: int 
     results = []
     t0 = time.perf_counter()
     for i, x0 in enumerate(_starts(problem, starts, seed)):
-        fun = lambda x: (lambda J, g: (J, g.reshape(-1)))(*shooting_gradient(problem, x.reshape(T, m)))
-        r = minimize(fun, x0.reshape(-1), jac=True, method="L-BFGS-B", bounds=bounds,
-                     options={"maxiter": maxiter, "maxfun": 2 * maxiter, "ftol": 1e-12, "gtol": 1e-7})
-        results.append((float(r.fun), r.x.reshape(T, m), int(r.nit)))
+        S, c, it = ilqr(problem, x0, iterations=maxiter)
+        results.append([S, c, it])
         if progress:
-            print(f"start {i}: S = {r.fun:.6f} ({r.nit} iterations, {time.perf_counter() - t0:.0f} s)", flush=True)
+            print(f"start {i}: iLQR S = {S:.6f} ({it} iterations, {time.perf_counter() - t0:.0f} s)", flush=True)
+    order = np.argsort([r[0] for r in results])
+    for i in order[:polish]:
+        fun = lambda x: (lambda J, g: (J, g.reshape(-1)))(*shooting_gradient(problem, x.reshape(T, m)))
+        r = minimize(fun, results[i][1].reshape(-1), jac=True, method="L-BFGS-B", bounds=bounds,
+                     options={"maxiter": 500, "maxfun": 1000, "ftol": 1e-13, "gtol": 1e-8})
+        if r.fun < results[i][0]:
+            results[i][0], results[i][1] = float(r.fun), r.x.reshape(T, m)
+        if progress:
+            print(f"polished start {i}: S = {results[i][0]:.6f}", flush=True)
     costs = np.array([r[0] for r in results])
     best = int(np.argmin(costs))
-    controls = results[best][1]
+    controls = np.asarray(results[best][1])
     replay = float(problem.open_loop_cost(torch.tensor(controls, dtype=D).unsqueeze(0))[0])
     return {"J_star": replay, "J_optimiser": float(costs[best]), "controls": controls.tolist(),
+            "method": f"multi-start iLQR ({maxiter} iterations max) + L-BFGS-B polish of the best {polish}",
             "starts": int(starts), "seed": int(seed), "maxiter": int(maxiter),
             "start_costs": costs.tolist(), "distinct_optima": distinct_optima(costs),
+            "best_count": int((costs <= costs[best] * (1 + 1e-3)).sum()),
             "projected_gradient": projected_gradient(problem, controls),
             "settings": problem.settings(), "wall_time_s": time.perf_counter() - t0}
 
@@ -197,7 +342,7 @@ def main(argv=None) -> None:
     ap.add_argument("overrides", nargs="*", help="problem.* overrides, e.g. problem.horizon=100")
     ap.add_argument("--starts", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--maxiter", type=int, default=400)
+    ap.add_argument("--maxiter", type=int, default=300)
     ap.add_argument("--out", default=None, help="default: nmdp_torch/assets/mujoco/<model>_reference.json")
     args = ap.parse_args(argv)
     config.register()

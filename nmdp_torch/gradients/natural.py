@@ -13,7 +13,8 @@ policy under the same visitation μ that weights the gradient; for a tilt it equ
 
 Why it matters: plain gradient steps stall on softmax plateaus. A state whose tilt is far
 too high is never entered, so its gradient vanishes with its probability; L-BFGS and Adam
-from f = 0 stop percent-level short of J* on a 10×10 grid (see README, "Optimisers").
+from f = 0 stop percent-level short of J* on a 10×10 grid (README, "How the infinite-horizon
+trainer learns, and what it reaches": "Natural gradient, not plain gradient").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Linear dynamical systems with linear feedback (paper §5.2, ``../shared/MATH.md`` §8).
+"""Linear dynamical systems with linear feedback (paper §5.2, ``docs/MATH.md`` §8).
 
     x_{t+1} = A x_t + B (K_t x_t + ε_t),   ε_t ~ N(0, Σ),   x_0 ~ N(m0, S0),   t = 0 … T−1.
 

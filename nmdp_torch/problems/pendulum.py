@@ -11,7 +11,7 @@ The world (``problem=pendulum``; defaults of the issue, see docs/pendulum.md):
   with u_t the applied torque, recovered from (x_t, x_{t+1}) by inverse dynamics, so S is a
   function of the state trajectory alone and Π_θ(x'|x) = N(ε(x, x'); 0, σ²/dt)·|∂ε/∂ω'| is exact.
 
-Reusable pieces (the LMDP pendulum of issue 5 builds on them):
+Reusable pieces (the pendulum LMDP, problems/pendulum_lmdp.py, builds on them):
 
 * :func:`load_model` — the MjModel shipped in ``nmdp_torch/assets/pendulum.xml``;
 * :class:`PendulumSim` — *one batched MuJoCo step from arbitrary states with arbitrary
@@ -131,7 +131,7 @@ class PendulumSim:
 
         ``alpha``, ``omega``, ``torque``: arrays (torch or numpy) of one broadcastable shape,
         any number of states; returns (α', ω') of that shape as float64 torch tensors.
-        This is the primitive issue 5 draws candidate next states with.
+        This is the primitive the pendulum LMDP draws candidate next states with.
         """
         a, w, u = (torch.as_tensor(v, dtype=torch.float64) for v in (alpha, omega, torque))
         a, w, u = torch.broadcast_tensors(a, w, u)

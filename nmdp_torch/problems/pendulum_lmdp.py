@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -51,13 +50,6 @@ from .tabular import TabularProblem, make_problem
 
 SCHEMES = ("random", "gauss_hermite", "cells")
 CELL_RANGE = 6.0     # ``cells``: standard deviations of noise covered by equal cells
-
-
-@dataclass
-class Candidates:
-    """Successor candidates of a batch of states, and the batch's own states."""
-    succ: Successors          # next: (B·M, 2) candidate states (α', ω'), seg: source index
-    states: torch.Tensor      # (B, 2) the source states
 
 
 class PendulumLMDP:

@@ -1,6 +1,6 @@
 """Tabular LMDPs and NMDPs: sparse passive dynamics, costs, start and terminal states.
 
-Conventions (``../shared/MATH.md`` §1–2):
+Conventions (``docs/MATH.md`` §1–2):
 
 * ``P0`` is a row-stochastic ``torch`` sparse CSR matrix, float64. The hot paths read its
   CSR arrays directly; nothing builds a dense n×n matrix.

@@ -36,7 +36,8 @@ def trainer_class(algo: str) -> type[Trainer]:
 def build_trainer(cfg: DictConfig, run_dir: str) -> Trainer:
     cls = trainer_class(cfg.algo.name)
     problem = cfg.problem.name
-    if cls.problems and problem not in cls.problems:
+    mujoco_task = "mujoco" in cls.problems and "model" in cfg.problem   # a config of problem=mujoco
+    if cls.problems and problem not in cls.problems and not mujoco_task:
         raise ConfigError(f"algo={cfg.algo.name} does not train problem={problem} "
                           f"(it trains: {', '.join(cls.problems)})")
     formulation = str(cfg.formulation.name)

@@ -1,4 +1,4 @@
-"""Trainers for linear dynamical systems (paper §5.2, ``../shared/MATH.md`` §8).
+"""Trainers for linear dynamical systems (paper §5.2, ``docs/MATH.md`` §8).
 
 * ``algo=analytic``: L-BFGS with a strong-Wolfe line search (the paper used minFunc) on the
   exact expected cost J(K) of :class:`~nmdp_torch.exact.lds.ExactLDS`; its autograd gradient

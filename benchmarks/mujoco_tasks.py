@@ -1,0 +1,200 @@
+#!/usr/bin/env python
+"""The MuJoCo tasks: every finite-horizon algorithm and torchrl PPO against the trajectory-
+optimisation reference (nmdp_torch.exact.trajopt), and the tanh actuator (beyond control-affine).
+
+For each task × algorithm × seed the default config of ``problem=<task>`` is trained (same random
+initial policy per seed); recorded per iteration: the noiseless cost and the environment steps.
+Reported: final noiseless cost / reference, iterations and env steps to 1.10 × reference, and,
+per task, the best finite-horizon algorithm against PPO at PPO's env steps.
+
+    python benchmarks/mujoco_tasks.py                                  # 3 seeds, all (hours on 2 cores)
+    python benchmarks/mujoco_tasks.py --quick                          # smoke run
+    python benchmarks/mujoco_tasks.py --tasks cartpole --iterations 60 --seeds 2 --algos nmdp_reinforce ppo
+    python benchmarks/mujoco_tasks.py --tanh --tasks pendulum cartpole # the tanh actuator study
+
+Writes benchmarks/results/mujoco_tasks[_tanh].json and .png, prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from multiprocessing import get_context
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from benchmarks._common import table, write_results  # noqa: E402
+
+VARIANTS = {
+    "nmdp_reinforce": ["algo=nmdp_reinforce"],
+    "gauss_newton": ["algo=gauss_newton"],
+    "pi2_paper": ["algo=pi2", "algo.form=paper"],
+    "pi2_reference": ["algo=pi2", "algo.form=reference"],
+    "reinforce": ["algo=reinforce"],
+    "ppo": ["algo=ppo"],
+}
+TANH = ["nmdp_reinforce", "gauss_newton", "pi2_paper", "pi2_reference"]
+
+
+def run_one(job: dict) -> dict:
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from nmdp_torch import config
+    from nmdp_torch.trainers import build_trainer
+
+    torch.set_num_threads(1)
+    config.register()
+    with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
+        cfg = compose("train", overrides=[f"problem={job['task']}", "progress=false", f"seed={job['seed']}",
+                                          *VARIANTS[job["algo"]], *job["extra"]])
+    trainer = build_trainer(cfg, os.path.join("/tmp", "mujoco_tasks", job["task"], job["algo"], str(job["seed"])))
+    iterations = trainer.total_iterations if job["algo"] == "ppo" else job["iterations"]
+    costs, steps = [trainer.noiseless_cost], [0]
+    t0 = time.perf_counter()
+    for it in range(iterations):
+        trainer.train_step(it)
+        costs.append(trainer.noiseless_cost)
+        steps.append(trainer.samples)
+    ref = trainer.reference
+    return {**job, "costs": costs, "env_steps": steps, "wall_s": time.perf_counter() - t0,
+            "optimum": None if ref is None else float(ref["J_star"])}
+
+
+def first(xs, level):
+    return next((i for i, c in enumerate(xs) if c <= level), None)
+
+
+def summarise(runs: list[dict]) -> list[dict]:
+    rows = []
+    keys = sorted({(r["task"], r["algo"]) for r in runs}, key=lambda k: (k[0], list(VARIANTS).index(k[1])))
+    for task, algo in keys:
+        rs = [r for r in runs if r["task"] == task and r["algo"] == algo]
+        J = rs[0]["optimum"]
+        finals = sorted(r["costs"][-1] for r in rs)
+        row = {"task": task, "algo": algo, "seeds": len(rs), "iterations": len(rs[0]["costs"]) - 1,
+               "env_steps": rs[0]["env_steps"][-1], "final_median": finals[len(finals) // 2],
+               "final_best": finals[0], "reference": J}
+        if J:
+            row["ratio_median"] = row["final_median"] / J
+            row["ratio_best"] = finals[0] / J
+            hits = [first(r["costs"], 1.10 * J) for r in rs]
+            ok = [h for h in hits if h is not None]
+            row["reached_1.10"] = f"{len(ok)}/{len(rs)}"
+            row["iters_to_1.10"] = sorted(ok)[len(ok) // 2] if ok else None
+            row["steps_to_1.10"] = (sorted(r["env_steps"][h] for r, h in zip(rs, hits) if h is not None)[len(ok) // 2]
+                                    if ok else None)
+        row["wall_s_median"] = sorted(r["wall_s"] for r in rs)[len(rs) // 2]
+        rows.append(row)
+    return rows
+
+
+def cost_at_steps(run: dict, steps: int) -> float:
+    """The noiseless cost after the last iteration that used at most ``steps`` env steps."""
+    i = max(j for j, s in enumerate(run["env_steps"]) if s <= steps)
+    return run["costs"][i]
+
+
+def versus_ppo(runs: list[dict]) -> list[dict]:
+    """Per task and seed: the best finite-horizon algorithm's cost at PPO's env steps vs PPO's."""
+    out = []
+    for task in sorted({r["task"] for r in runs}):
+        ppo = [r for r in runs if r["task"] == task and r["algo"] == "ppo"]
+        for p in ppo:
+            steps = p["env_steps"][-1]
+            ours = [r for r in runs if r["task"] == task and r["algo"] != "ppo" and r["seed"] == p["seed"]]
+            if not ours:
+                continue
+            best = min(ours, key=lambda r: cost_at_steps(r, steps))
+            out.append({"task": task, "seed": p["seed"], "env_steps": steps, "ppo": p["costs"][-1],
+                        "best_ours": cost_at_steps(best, steps), "best_algo": best["algo"]})
+    return out
+
+
+def plot(runs, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    tasks = sorted({r["task"] for r in runs})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
+    colours = dict(zip(VARIANTS, ["C0", "C1", "C2", "C3", "C4", "C5"]))
+    for ax, task in zip(axes[0], tasks):
+        for algo in VARIANTS:
+            rs = [r for r in runs if r["task"] == task and r["algo"] == algo]
+            for i, r in enumerate(rs):
+                ax.plot(r["env_steps"], r["costs"], color=colours[algo], lw=1, alpha=0.8,
+                        label=algo if i == 0 else None)
+        J = next((r["optimum"] for r in runs if r["task"] == task and r["optimum"]), None)
+        if J:
+            ax.axhline(J, color="k", ls="--", lw=1, label="reference J*")
+            ax.axhline(1.1 * J, color="k", ls=":", lw=1, label="1.10 J*")
+        ax.set_title(task)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("noiseless cost")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tasks", nargs="+", default=["cartpole", "acrobot"])
+    ap.add_argument("--algos", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--iterations", type=int, default=200)
+    ap.add_argument("--ppo-steps", type=int, default=None, help="PPO env steps (default: its config's)")
+    ap.add_argument("--tanh", action="store_true", help="problem.actuator=tanh, NMDP-REINFORCE, GN, PI² only")
+    ap.add_argument("--extra", nargs="*", default=[], help="overrides for every run")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--name", default=None)
+    args = ap.parse_args(argv)
+    extra = list(args.extra)
+    algos = args.algos
+    if args.tanh:
+        extra.append("problem.actuator=tanh")
+        algos = [a for a in algos if a in TANH]
+    if args.quick:
+        args.seeds, args.iterations = 1, 3
+        extra += ["problem.horizon=20", "algo.num_rollouts=8", "algo.ls_rollouts=2"]
+    jobs = []
+    for task in args.tasks:
+        for algo in algos:
+            for seed in range(args.seeds):
+                e = list(extra)
+                if algo == "ppo":
+                    e = [x for x in e if not x.startswith(("algo.num_rollouts", "algo.ls_rollouts"))]
+                    if args.quick:
+                        e += ["algo.num_envs=4", "algo.frames_per_batch=80", "algo.minibatch=40",
+                              "algo.env_steps=160", "algo.epochs=1"]
+                    elif args.ppo_steps:
+                        e.append(f"algo.env_steps={args.ppo_steps}")
+                jobs.append({"task": task, "algo": algo, "seed": seed, "iterations": args.iterations, "extra": e})
+    t0 = time.perf_counter()
+    if args.workers > 1:
+        with get_context("spawn").Pool(args.workers) as pool:
+            runs = pool.map(run_one, jobs)
+    else:
+        runs = [run_one(j) for j in jobs]
+    rows = summarise(runs)
+    vs = versus_ppo(runs)
+    name = args.name or ("mujoco_tasks_tanh" if args.tanh else "mujoco_tasks") + ("_quick" if args.quick else "")
+    cols = ["task", "algo", "seeds", "iterations", "env_steps", "final_median", "ratio_median", "ratio_best",
+            "reached_1.10", "iters_to_1.10", "steps_to_1.10", "wall_s_median"]
+    print(table(rows, cols))
+    if vs:
+        print(table(vs, ["task", "seed", "env_steps", "ppo", "best_ours", "best_algo"]))
+    path = write_results(name, {"args": vars(args), "rows": rows, "versus_ppo": vs, "runs": runs,
+                                "wall_s": time.perf_counter() - t0})
+    png = path[:-5] + ".png"
+    plot(runs, png)
+    print(f"wrote {path} and {png}")
+
+
+if __name__ == "__main__":
+    main()
