@@ -281,6 +281,34 @@ def optimise(problem: MuJoCoNMDP, starts: int = 16, seed: int = 0, maxiter: int 
             "settings": problem.settings(), "wall_time_s": time.perf_counter() - t0}
 
 
+def merge(problem: MuJoCoNMDP, refs: list[dict], polish_iterations: int = 3000) -> dict:
+    """Several runs of :func:`optimise` (other seeds) as one: all their starts, the best sequence
+    polished again by L-BFGS-B (``polish_iterations``) and replayed through mj_step."""
+    from scipy.optimize import minimize
+
+    T, m = problem.horizon, problem.m
+    for r in refs:
+        if r["settings"] != problem.settings():
+            raise ValueError("merge: the runs were made for other settings")
+    best = min(refs, key=lambda r: r["J_star"])
+    lo, hi = problem.ctrl_low.numpy(), problem.ctrl_high.numpy()
+    bounds = [(float(lo[j]) if np.isfinite(lo[j]) else None, float(hi[j]) if np.isfinite(hi[j]) else None)
+              for _ in range(T) for j in range(m)]
+    fun = lambda x: (lambda J, g: (J, g.reshape(-1)))(*shooting_gradient(problem, x.reshape(T, m)))
+    r = minimize(fun, np.asarray(best["controls"]).reshape(-1), jac=True, method="L-BFGS-B", bounds=bounds,
+                 options={"maxiter": polish_iterations, "maxfun": 2 * polish_iterations, "ftol": 1e-15, "gtol": 1e-9})
+    controls = r.x.reshape(T, m) if r.fun < best["J_optimiser"] else np.asarray(best["controls"])
+    costs = np.concatenate([np.asarray(x["start_costs"]) for x in refs])
+    J = float(problem.open_loop_cost(torch.tensor(controls, dtype=D).unsqueeze(0))[0])
+    costs[np.argmin(costs)] = min(J, costs.min())
+    return {**best, "J_star": J, "J_optimiser": float(min(r.fun, best["J_optimiser"])), "controls": controls.tolist(),
+            "starts": int(sum(x["starts"] for x in refs)), "seed": [x["seed"] for x in refs],
+            "start_costs": costs.tolist(), "distinct_optima": distinct_optima(costs),
+            "best_count": int((costs <= J * (1 + 1e-3)).sum()),
+            "projected_gradient": projected_gradient(problem, controls),
+            "wall_time_s": float(sum(x["wall_time_s"] for x in refs))}
+
+
 def distinct_optima(costs, rel: float = 1e-3) -> int:
     """How many different local optima the starts reached (costs equal to ``rel`` count as one)."""
     vals = np.sort(np.asarray(costs, dtype=float))
@@ -343,6 +371,7 @@ def main(argv=None) -> None:
     ap.add_argument("--starts", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--maxiter", type=int, default=300)
+    ap.add_argument("--merge", nargs="+", default=None, help="combine earlier runs' JSON files (no new starts)")
     ap.add_argument("--out", default=None, help="default: nmdp_torch/assets/mujoco/<model>_reference.json")
     args = ap.parse_args(argv)
     config.register()
@@ -351,7 +380,14 @@ def main(argv=None) -> None:
         cfg = compose("train", overrides=[f"problem={args.task}", *args.overrides])
     torch.set_num_threads(1)
     problem = build_mujoco_problem(cfg.problem)
-    ref = optimise(problem, starts=args.starts, seed=args.seed, maxiter=args.maxiter, progress=True)
+    if args.merge:
+        refs = []
+        for f in args.merge:
+            with open(f) as fh:
+                refs.append(json.load(fh))
+        ref = merge(problem, refs)
+    else:
+        ref = optimise(problem, starts=args.starts, seed=args.seed, maxiter=args.maxiter, progress=True)
     out = args.out or reference_path(problem.model_name)
     with open(out, "w") as f:
         json.dump(ref, f, indent=1)
