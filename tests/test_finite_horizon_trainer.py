@@ -231,6 +231,12 @@ def test_user_model_and_cost_file_through_the_cli(tmp_path):
     for key in ("noiseless_cost", "env_steps", "iterations", "wall_time_s"):
         assert key in metrics
     assert metrics["iterations"] == 3 and metrics["optimum"] is None
+    r = run_cli("evaluate.py", f"checkpoint={run / 'checkpoint.pt'}", "num_rollouts=20",
+                f"hydra.run.dir={tmp_path / 'eval'}", cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    ev = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert ev["noiseless_cost"] == pytest.approx(metrics["noiseless_cost"], abs=1e-12) and ev["noisy_cost_se"] > 0
+    assert (tmp_path / "eval" / "slider.png").stat().st_size > 5000
     for over, message in [(f"problem.cost={tmp_path / 'costs.py'}:nope", "has no function 'nope'"),
                           (f"problem.model={tmp_path / 'none.xml'}", "no MJCF file")]:
         r = run_cli("train.py", *base, f"problem.cost={tmp_path / 'costs.py'}:reach", over,

@@ -1,11 +1,12 @@
 # @package _global_
 # Acrobot swing-up, torque at the elbow only (nmdp_torch/assets/mujoco/acrobot.xml): a config of problem=mujoco.
+# Default algorithm Gauss–Newton (Theorem 2), as for the cart-pole.
 defaults:
   - /schema/problem@problem: mujoco
   - override /formulation: fh
   - override /policy: mujoco_mlp
   - override /critic: none
-  - override /algo: nmdp_reinforce
+  - override /algo: gauss_newton
   - _self_
 
 problem:
