@@ -73,6 +73,7 @@ def test_noise_recovery_is_exact_on_every_shipped_model(name, actuator):
     assert residual.max() < 1e-9                   # the unactuated rows: zero up to round-off
     assert (p.recover_noise(traj) - noise).abs().max() < 1e-9
     assert traj.command.abs().max() <= p.ctrl_high.max()
+    assert torch.allclose(p.cost(traj), p.cost(traj, recover=True), atol=1e-10, rtol=0)
 
 
 @pytest.mark.parametrize("integrator", ["Euler", "implicitfast", "implicit"])

@@ -458,12 +458,13 @@ class MuJoCoNMDP:
         acc = ((qvel[:, 1:] - qvel[:, :T]) / self.dt).reshape(-1, self.nv).numpy()
         out = np.empty((q.shape[0], self.nv))
         d, model, inverse = self._inv, self.model, mujoco.mj_inverse
+        dq, dv, da, f = d.qpos, d.qvel, d.qacc, d.qfrc_inverse      # views, bound once
         for i in range(q.shape[0]):
-            d.qpos[:] = q[i]
-            d.qvel[:] = v[i]
-            d.qacc[:] = acc[i]
+            dq[:] = q[i]
+            dv[:] = v[i]
+            da[:] = acc[i]
             inverse(model, d)
-            out[i] = d.qfrc_inverse
+            out[i] = f
         return torch.from_numpy(out).reshape(k, T, self.nv)
 
     def recover(self, traj_or_qpos, qvel: Optional[torch.Tensor] = None, residual: bool = False):
@@ -505,9 +506,12 @@ class MuJoCoNMDP:
         u = self.recover(traj) if applied is None else applied
         return self.step_costs(traj.qpos, traj.qvel, u), self.final_costs(traj.qpos, traj.qvel)
 
-    def cost(self, traj: MJTrajectory) -> torch.Tensor:
-        """S(X) (k,), a function of the states alone (inputs recovered by inverse dynamics)."""
-        step, final = self.trajectory_costs(traj)
+    def cost(self, traj: MJTrajectory, recover: bool = False) -> torch.Tensor:
+        """S(X) (k,). With ``recover`` the inputs are recovered from the states by inverse dynamics
+        (what the estimators use); without, the rollout's recorded inputs, which equal the recovered
+        ones to ~1e-13 (tests/test_mujoco_problem.py) at a fraction of the cost (line searches,
+        noiseless figures of merit)."""
+        step, final = self.trajectory_costs(traj, None if recover else traj.applied)
         return step.sum(1) + (0.0 if final is None else final)
 
     def noiseless_costs(self, command_fn: StateCommandFn, k: int = 1) -> torch.Tensor:
