@@ -65,3 +65,17 @@ def test_shipped_reference_replays_to_its_cost(name):
     assert load_reference(task(name, "problem.horizon=20")) is None        # other settings: not this cache
     with open(reference_path(name)) as f:
         assert json.load(f)["settings"]["model"] == name
+
+
+def test_mujoco_tasks_benchmark_quick_smoke(tmp_path):
+    import subprocess
+    import sys
+    out = tmp_path / "mt"
+    r = subprocess.run([sys.executable, "benchmarks/mujoco_tasks.py", "--quick", "--tasks", "cartpole",
+                        "--algos", "gauss_newton", "ppo", "--workers", "1", "--name", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "mt.json").read_text())
+    assert {row["algo"] for row in res["rows"]} == {"gauss_newton", "ppo"} and res["versus_ppo"]
+    assert res["rows"][0]["reference"] is None            # horizon 20: not the cached settings
+    assert (tmp_path / "mt.png").exists()
