@@ -243,3 +243,11 @@ def test_user_model_and_cost_file_through_the_cli(tmp_path):
                     f"hydra.run.dir={tmp_path / 'bad'}", cwd=str(tmp_path))
         last = r.stderr.strip().splitlines()[-1]
         assert r.returncode == 2 and last.startswith("error: ") and message in last, r.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task,target", [("cartpole", 1.05), ("acrobot", 1.10)])
+def test_default_mujoco_task_reaches_its_target(tmp_path, task, target):
+    """The default run (Gauss–Newton, 200 iterations) against the trajopt reference (~5–10 min)."""
+    metrics = build_trainer(compose_task(task), str(tmp_path)).fit()
+    assert metrics["noiseless_cost"] <= target * metrics["optimum"]
