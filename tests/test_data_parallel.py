@@ -120,7 +120,8 @@ def _pooled_single_process(overrides: list[str], k: int, m: int, ranks: int = 2)
         bs = pooled(helper.collect)(it)
         traj = type(bs[0].traj)(*[torch.cat([getattr(b.traj, f) for b in bs]) if torch.is_tensor(getattr(bs[0].traj, f))
                                    else getattr(bs[0].traj, f) for f in bs[0].traj.__dataclass_fields__])
-        return Batch(traj, *(torch.cat([getattr(b, f) for b in bs]) for f in ("torque", "step_cost", "cost")))
+        cat = lambda f: None if getattr(bs[0], f) is None else torch.cat([getattr(b, f) for b in bs])
+        return Batch(traj, *(cat(f) for f in ("applied", "step_cost", "final_cost", "cost")))
 
     trainer.collect = collect
     trainer.line_search_noise = lambda it: torch.cat(pooled(helper.line_search_noise)(it))
