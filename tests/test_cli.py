@@ -249,8 +249,10 @@ def test_out_of_range_values_are_named_with_their_range(overrides, message):
 
 def test_default_configs_validate():
     from nmdp_torch.config.validate import validate
+    required = {"lmdp_file": ["problem.path=x.npz"], "lds_file": ["problem.path=x.npz"],
+                "mujoco": ["problem.model=cartpole", "problem.cost=nmdp_torch.problems.tasks:cartpole_swing_up"]}
     for group, option in OPTIONS:
-        validate(compose(f"{group}={option}", *(["problem.path=x.npz"] if option.endswith("_file") else [])))
+        validate(compose(f"{group}={option}", *(required.get(option, []) if group == "problem" else [])))
 
 
 @pytest.mark.parametrize("overrides,expect", [

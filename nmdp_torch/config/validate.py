@@ -74,7 +74,7 @@ RANGES: dict[str, Range] = {
     "formulation.gamma": ANY,
     # policy
     "policy.init": ANY, "policy.hidden": COUNT, "policy.n_alpha": ge(2), "policy.n_omega": ge(2),
-    "policy.omega_max": gt(0), "policy.width": gt(0), "policy.init_std": ge(0),
+    "policy.omega_max": gt(0), "policy.width": gt(0), "policy.init_std": ge(0), "policy.vel_scale": gt(0),
     # critic
     "critic.lam": UNIT, "critic.ridge": ge(0), "critic.memory": Range(0.0, 1.0, False, True),
     "critic.memory_max_kl": ge(0), "critic.rbf_centres": ge(2), "critic.rbf_omega_max": gt(0),

@@ -71,10 +71,23 @@ class SparseSystem:
         return self._lu
 
     def _hierarchy(self, transpose: bool):
+        """The Ruge–Stüben hierarchy of A (or Aᵀ), or None where its coarsening breaks down
+        (rows whose strong connections vanish give pyamg non-finite coarse operators)."""
         if transpose not in self._amg:
+            import contextlib
+            import io
+
             import pyamg
             A = self.A.T.tocsr() if transpose else self.A
-            self._amg[transpose] = pyamg.ruge_stuben_solver(A, max_coarse=500)
+            try:
+                with contextlib.redirect_stdout(io.StringIO()), np.errstate(all="ignore"):
+                    ml = pyamg.ruge_stuben_solver(A, max_coarse=500)
+                coarse = ml.levels[-1].A
+                if not np.all(np.isfinite(coarse.data)):
+                    ml = None
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                ml = None
+            self._amg[transpose] = ml
         return self._amg[transpose]
 
     # ------------------------------------------------------------------ checks
@@ -138,6 +151,8 @@ class SparseSystem:
             ml = _Plain()
         else:
             ml = self._hierarchy(transpose)
+            if ml is None:
+                return None
         if self._absA is None:
             self._absA = abs(self.A)
         absA = self._absA.T if transpose else self._absA
@@ -145,8 +160,12 @@ class SparseSystem:
         # a short unpreconditioned run is a probe (does it converge at all?): BiCGSTAB only;
         # AMG may also try GMRES
         for accel in (("bicgstab",) if backend == "krylov" else ("bicgstab", "gmres")):
-            with np.errstate(all="ignore"):
-                x = ml.solve(b, x0=x, tol=1e-14, maxiter=200, accel=accel)
+            try:
+                with np.errstate(all="ignore"):
+                    x = ml.solve(b, x0=x, tol=1e-14, maxiter=200, accel=accel)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                x = None
+                continue
             # normwise in the max norm, against the size of the terms that cancel
             scale = max(float(np.abs(b).max()), float((absA @ np.abs(x)).max()), 1e-300)
             if np.all(np.isfinite(x)) and np.abs(b - A @ x).max() <= AMG_TOL * scale:

@@ -151,7 +151,8 @@ def _sweep(problem, formulation, gamma, tol) -> "Solution":
     log_pi = tilted_log_pi(problem, g * vt)
     if formulation == "ih":
         objective = rho
-        if math.isfinite(res) and problem.n <= DIRECT_MAX_N:
+        scale = max(1.0, float(np.abs(v).max())) if math.isfinite(res) else math.inf
+        if res <= ACCEPT * scale and problem.n <= DIRECT_MAX_N:
             # μ*·v = 0 from the optimal policy's stationary distribution; above DIRECT_MAX_N
             # that costs more than the sweeps, and v keeps v(x_ref) = 0 at the cheapest state
             vt = vt - float(evaluate_policy(problem, log_pi, "ih").mu @ vt)

@@ -127,7 +127,8 @@ def sweep_solve(problem, formulation: str, gamma: float | None, v0: np.ndarray, 
         gv, rho = double_sweep(v)
         f = gv - v
         size = float(np.abs(f).max())
-        if not np.isfinite(size):
+        if not np.isfinite(size):    # diverged: hand back what it had, marked as such
+            v[:] = np.nan
             sweeps = 2 * it
             break
         if size <= tol * max(1.0, float(np.abs(gv).max())):
