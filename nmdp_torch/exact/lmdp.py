@@ -39,7 +39,8 @@ Z_MIN = 1e-250  # below this z-space solutions lose their digits to underflow
 
 @dataclass
 class Solution:
-    v: torch.Tensor           # (n,) optimal value (IH: differential value with μ*·v = 0)
+    v: torch.Tensor           # (n,) optimal value (IH: differential value, μ*·v = 0 when solved
+                              # directly, v = 0 at the cheapest state when swept)
     tilt: torch.Tensor        # (n,) f* = ḡ v*, the optimal tilt (up to a constant)
     objective: float          # J* (FE/IHD: Σ μ0 v*, IH: c*)
     log_pi: torch.Tensor      # (nnz,) the optimal policy on P0's edges
@@ -150,12 +151,10 @@ def _sweep(problem, formulation, gamma, tol) -> "Solution":
         if np.all(np.isfinite(v)) else math.inf
     log_pi = tilted_log_pi(problem, g * vt)
     if formulation == "ih":
+        # v keeps v(x_ref) = 0 at the cheapest state: μ*·v = 0 would need the optimal chain's
+        # stationary distribution, a pinned solve whose conditioning is the return time to one
+        # state (~n steps on an expander: minutes at 10⁴ states, where the sweeps take seconds)
         objective = rho
-        scale = max(1.0, float(np.abs(v).max())) if math.isfinite(res) else math.inf
-        if res <= ACCEPT * scale and problem.n <= DIRECT_MAX_N:
-            # μ*·v = 0 from the optimal policy's stationary distribution; above DIRECT_MAX_N
-            # that costs more than the sweeps, and v keeps v(x_ref) = 0 at the cheapest state
-            vt = vt - float(evaluate_policy(problem, log_pi, "ih").mu @ vt)
     else:
         objective = float(problem.mu0 @ vt)
     return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=res, iterations=sweeps,
