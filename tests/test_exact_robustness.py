@@ -18,7 +18,7 @@ import scipy.sparse as sp
 import torch
 
 from nmdp_torch.exact import lmdp
-from nmdp_torch.exact.evaluation import NumericalError, escape_probability, evaluate_policy
+from nmdp_torch.exact.evaluation import escape_probability, evaluate_policy
 from nmdp_torch.problems.tabular import make_problem
 
 
@@ -238,11 +238,7 @@ def test_random_policies_never_beat_the_optimum(form):
         gen = torch.Generator().manual_seed(seed)
         for scale in (1.0, 10.0, 40.0, 200.0):    # ever sharper tilts: nearly deterministic, nearly trapped
             f = scale * torch.randn(p.n, generator=gen, dtype=torch.float64)
-            try:
-                ev = evaluate_policy(p, lmdp.tilted_log_pi(p, f), form, gamma)
-            except NumericalError as e:   # IH: a chain that no longer returns is refused, not mis-valued
-                assert form == "ih", e
-                continue
+            ev = evaluate_policy(p, lmdp.tilted_log_pi(p, f), form, gamma)
             assert ev.objective >= J_star * (1 - 1e-12) - 1e-12, (seed, scale, ev.objective, J_star)
 
 

@@ -106,7 +106,7 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     if formulation == "fe":
         N = problem.nonterminal.numpy()
         vT = problem.terminal_value().numpy()
-        b = cn[N] + _rows_times(chain.Pi[N], vT, problem.terminal.numpy())
+        b = cn[N] + chain.Pi[N] @ vT          # vT is 0 off the terminals
         x0 = None if v0 is None or not bool(torch.isfinite(v0).all()) else v0.numpy()[N]
         sol = chain.exit_solve(N, b, visit_source=mu0[N] if visitation else None, x0=x0)
         v = vT.copy()
@@ -127,11 +127,6 @@ def _dot_inf(w: np.ndarray, v: np.ndarray) -> float:
     """w·v with 0·inf = 0 (states no start reaches do not count)."""
     keep = w != 0
     return float(w[keep] @ v[keep])
-
-
-def _rows_times(P: sp.csr_matrix, x: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """P[:, cols] @ x[cols] without forming the column slice."""
-    return P @ np.where(cols, x, 0.0)
 
 
 class _Chain:

@@ -53,13 +53,11 @@ class SparseSystem:
                 ["krylov", "direct"] if self.n <= DIRECT_MAX_N else ["krylov", "amg", "direct"]
         else:
             self.backends = [method] if method == "direct" else [method, "direct"]
-        self.method = self.backends[0]
         self._lu = None
         self._amg: dict[bool, object] = {}
         self._absA = None
         self._krylov_failed = False
         self.backward_error = 0.0
-        self.used = self.method
 
     # ------------------------------------------------------------------ backends
     def _factor(self):
@@ -116,11 +114,9 @@ class SparseSystem:
                 continue   # it did not converge on this matrix before: do not pay for it again
             x = self._solve_iterative(b, transpose, x0, backend)
             if x is not None:
-                self.used = backend
                 return x
             if backend == "krylov":
                 self._krylov_failed = True
-        self.used = "direct"
         return self._solve_direct(b, transpose)
 
     def _solve_direct(self, b: np.ndarray, transpose: bool) -> np.ndarray:

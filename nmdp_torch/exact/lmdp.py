@@ -109,11 +109,11 @@ def solve(problem: TabularProblem, formulation: str, gamma: float | None = None,
     for start in starts:
         try:
             with np.errstate(all="ignore"):
-                v, method = start()
+                v, label = start()
             if not bool(torch.isfinite(v).all()):
-                failures.append(f"{method}: non-finite start")
+                failures.append(f"{label}: non-finite start")
                 continue
-            sol = _newton(problem, formulation, gamma, v, tol, max_newton, method)
+            sol = _newton(problem, formulation, gamma, v, tol, max_newton, label)
         except (NumericalError, SingularSystemError) as e:
             failures.append(str(e))
             continue
@@ -133,8 +133,8 @@ def solve(problem: TabularProblem, formulation: str, gamma: float | None = None,
 
 
 # Above this, ordered Gauss–Seidel sweeps come first (exact/sweeping.py): a sparse LU fills in
-# badly on wide stencils and on expanders (measured: 140 s for a 10⁴-state random graph with
-# 6 successors per state, where 20 sweeps take 0.1 s).
+# badly on wide stencils and on expanders (measured: 89–140 s for a 10⁴-state random graph with
+# 6 successors per state, where the sweeps take 0.4 s; benchmarks/tabular.py).
 SWEEP_MIN_N = 2_000
 
 

@@ -380,14 +380,17 @@ def trust_region_step(params: list[torch.Tensor], direction: list[torch.Tensor],
     and ``refuse()`` (a trap check, if given) has no objection. Returns the step size taken;
     0 (the policy unchanged) if every step was refused."""
     start = [p.detach().clone() for p in params]
-    for _ in range(max_halvings):
+    refused = False
+    for k in range(max_halvings):
+        eta = eta if k == 0 else 0.5 * eta
         with torch.no_grad():
             for p, p0, d in zip(params, start, direction):
                 p.copy_(p0 - eta * d)
-        if (max_kl is None or step_kl() <= max_kl) and (refuse is None or not refuse()):
-            return eta
-        eta *= 0.5
-    if refuse is not None and refuse():
+        if max_kl is None or step_kl() <= max_kl:
+            refused = refuse is not None and refuse()
+            if not refused:
+                return eta
+    if refused:   # the smallest step still walks into a trap: stay
         with torch.no_grad():
             for p, p0 in zip(params, start):
                 p.copy_(p0)
