@@ -47,9 +47,9 @@ def main() -> None:
     rows = []
     for scheme, M in [(s, M) for s in args.schemes for M in args.candidates]:
         t0 = time.perf_counter()
-        r = monte_carlo_objective(trainer.problem, trainer.policy, trainer.formulation, trainer.gamma,
+        r = monte_carlo_objective(trainer.problem, trainer.policy, trainer.formulation, None,
                                   args.rollouts, M, 32, generator(args.seed, "eval"), scheme=scheme)
-        rows.append({"formulation": trainer.formulation, "scheme": scheme, "candidates": M,
+        rows.append({"formulation": trainer.formulation.name, "scheme": scheme, "candidates": M,
                      "rollouts": args.rollouts, "seconds": time.perf_counter() - t0,
                      "objective": r["objective"], "stderr": r["stderr"], "optimum_discretised": trainer.optimum,
                      "relative_gap": r["objective"] / trainer.optimum - 1})

@@ -9,6 +9,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from .formulation import Formulation  # noqa: E402
+
 
 def _grid_image(problem, values: torch.Tensor) -> np.ndarray:
     H, W = problem.grid_shape
@@ -18,13 +20,14 @@ def _grid_image(problem, values: torch.Tensor) -> np.ndarray:
     return img
 
 
-def plot_tabular_evaluation(problem, evaluation, optimum, traj, formulation: str, path: str,
+def plot_tabular_evaluation(problem, evaluation, optimum, traj, formulation, path: str,
                             num_paths: int = 8, optimal_traj=None) -> str:
     """Grid worlds: learned v beside v*, each with trajectories sampled from its own policy
     (the same random numbers, so paths differ only where the policies do), and the learned
     policy's visitation; other problems: v against v* per state, and the visitation μ."""
     v, v_star = evaluation.v, optimum.v
-    if formulation == "ih":
+    differential = Formulation.of(formulation).average_cost   # values up to a constant
+    if differential:
         v_star = v_star - v_star.mean()
         v = v - v.mean()
     if problem.grid_shape is not None:
@@ -40,7 +43,7 @@ def plot_tabular_evaluation(problem, evaluation, optimum, traj, formulation: str
             _mark_goals(ax, problem)
             ax.set_xticks([]), ax.set_yticks([])
             ax.legend(loc="upper left", fontsize=7, framealpha=0.7)
-        value = "relative value v(x) − mean (average cost)" if formulation == "ih" else "value v(x), expected cost-to-go"
+        value = "relative value v(x) − mean (average cost)" if differential else "value v(x), expected cost-to-go"
         fig.colorbar(im, ax=axes[:2], shrink=0.8, label=value)
         mu = evaluation.mu / evaluation.mu.sum()
         im = axes[2].imshow(_grid_image(problem, mu), cmap="magma")

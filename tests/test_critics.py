@@ -8,6 +8,7 @@ import torch
 from nmdp_torch.critics import LSTDCritic, TDCritic, linear_features
 from nmdp_torch.exact import lmdp
 from nmdp_torch.exact.evaluation import evaluate_policy
+from nmdp_torch.formulation import Formulation
 from nmdp_torch.policies.tilted import LookupFeatures, mlp
 from nmdp_torch.problems.gridworld import grid_world
 from nmdp_torch.seeding import generator
@@ -26,7 +27,7 @@ class _Batches:
         self.log_pi = lmdp.tilted_log_pi(p, f)
         self.exact = evaluate_policy(p, self.log_pi, form, 0.9)
         t = ActorCriticTrainer.__new__(ActorCriticTrainer)   # borrow critic_batch without a config
-        t.problem, t.formulation = p, form
+        t.problem, t.formulation = p, Formulation.of(form, 0.9)
         self.trainer = t
 
     def batch(self, k, num):

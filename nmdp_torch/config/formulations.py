@@ -1,4 +1,5 @@
-"""Schemas for ``conf/formulation``: which objective (MATH.md §1)."""
+"""Schemas for ``conf/formulation``: which objective (docs/MATH.md §1). What each one means
+to the code is :class:`nmdp_torch.formulation.Formulation`, built from this group."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 
-class Formulation(StrEnum):
+class FormulationName(StrEnum):
     fe = "fe"     # first exit
     ihd = "ihd"   # infinite horizon, discounted
     ih = "ih"     # infinite horizon, average cost
@@ -15,13 +16,13 @@ class Formulation(StrEnum):
 
 @dataclass
 class FormulationConfig:
-    name: Formulation = Formulation.fe
+    name: FormulationName = FormulationName.fe
     gamma: float = 0.95                   # used by ihd only
 
 
 SCHEMAS = {
-    "fe": FormulationConfig(name=Formulation.fe),
-    "ihd": FormulationConfig(name=Formulation.ihd),
-    "ih": FormulationConfig(name=Formulation.ih),
-    "fh": FormulationConfig(name=Formulation.fh),
+    "fe": FormulationConfig(name=FormulationName.fe),
+    "ihd": FormulationConfig(name=FormulationName.ihd),
+    "ih": FormulationConfig(name=FormulationName.ih),
+    "fh": FormulationConfig(name=FormulationName.fh),
 }

@@ -7,6 +7,7 @@ from omegaconf import DictConfig
 
 from ..config import value
 from ..errors import ConfigError
+from ..formulation import Formulation
 from ..policies.tilted import LookupFeatures, mlp
 from ..problems.tabular import TabularProblem
 from ..seeding import generator
@@ -29,37 +30,36 @@ def linear_features(problem: TabularProblem, kind: str) -> torch.Tensor:
     return torch.cat([problem.features, torch.ones(problem.n, 1, dtype=torch.float64)], 1)
 
 
-def build_tabular_critic(cfg: DictConfig, problem: TabularProblem, formulation: str,
-                         gamma: float | None, seed: int) -> Critic:
+def build_tabular_critic(cfg: DictConfig, problem: TabularProblem, formulation: Formulation,
+                         seed: int) -> Critic:
     name = cfg.name
     if name == "exact":
-        return ExactCritic(problem, formulation, gamma)
+        return ExactCritic(problem, formulation)
     if name == "lstd":
         if value(cfg.features) == "one_hot" and problem.n > 5000:
             raise ConfigError(f"critic=lstd with one-hot features on {problem.n} states needs an "
                               f"n×n matrix; use critic=exact, critic=td or critic.features=problem")
-        return LSTDCritic(linear_features(problem, value(cfg.features)), formulation, gamma,
+        return LSTDCritic(linear_features(problem, value(cfg.features)), formulation,
                           lam=cfg.lam, ridge=cfg.ridge, memory=cfg.memory)
     if name == "td":
         if problem.features is None:
             raise ConfigError("critic=td needs state features; this problem has none")
         torch.manual_seed(seed)
         net = mlp(problem.features.shape[1], list(cfg.hidden), 1, value(cfg.activation))
-        return TDCritic(net, LookupFeatures(problem.features), formulation, gamma, lam=cfg.lam,
+        return TDCritic(net, LookupFeatures(problem.features), formulation, lam=cfg.lam,
                         lr=cfg.lr, epochs=cfg.epochs, minibatch=cfg.minibatch,
                         generator=generator(seed, "critic"))
     raise ConfigError(f"critic={name} does not apply to tabular problems (exact, lstd, td)")
 
 
-def build_continuous_critic(cfg: DictConfig, problem, formulation: str, gamma: float | None,
-                            seed: int) -> Critic:
+def build_continuous_critic(cfg: DictConfig, problem, formulation: Formulation, seed: int) -> Critic:
     """A critic for continuous states (``problem=pendulum_lmdp``): neural TD(λ) on the
     problem's features, or LSTD(λ) on a normalised RBF grid over (α, ω) plus a constant."""
     name = cfg.name
     if name == "td":
         torch.manual_seed(seed)
         net = mlp(problem.features(problem.start).shape[-1], list(cfg.hidden), 1, value(cfg.activation))
-        return TDCritic(net, problem.features, formulation, gamma, lam=cfg.lam, lr=cfg.lr, epochs=cfg.epochs,
+        return TDCritic(net, problem.features, formulation, lam=cfg.lam, lr=cfg.lr, epochs=cfg.epochs,
                         minibatch=cfg.minibatch, generator=generator(seed, "critic"))
     if name == "lstd":
         if value(cfg.features) != "rbf":
@@ -71,6 +71,6 @@ def build_continuous_critic(cfg: DictConfig, problem, formulation: str, gamma: f
         def phi(states: torch.Tensor) -> torch.Tensor:
             b = basis(states[..., 0], states[..., 1])
             return torch.cat([b, torch.ones_like(b[..., :1])], -1)
-        return LSTDCritic(phi, formulation, gamma, lam=cfg.lam, ridge=cfg.ridge, memory=cfg.memory,
+        return LSTDCritic(phi, formulation, lam=cfg.lam, ridge=cfg.ridge, memory=cfg.memory,
                           dim=basis.size + 1)
     raise ConfigError(f"critic={name} does not apply to problem={problem.name} (td, lstd with features=rbf)")

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import distributed
+from ..formulation import Formulation
 
 
 @dataclass
@@ -37,10 +38,10 @@ class CriticBatch:
 class Critic:
     exact = False
 
-    def __init__(self, formulation: str, gamma: float | None):
-        self.formulation = formulation
-        self.gamma = float(gamma) if formulation == "ihd" else 1.0   # ḡ
-        self.rho = 0.0                                               # IH average cost
+    def __init__(self, formulation: Formulation | str, gamma: float | None = None):
+        self.formulation = Formulation.of(formulation, gamma)
+        self.gbar = self.formulation.gbar   # ḡ
+        self.rho = 0.0                      # IH average cost
 
     def fit(self, batch: CriticBatch, reuse: bool = True) -> dict[str, float]:
         """Fit to ``batch``. ``reuse=False``: the policy just moved far, forget older data."""

@@ -12,13 +12,13 @@ from .base import Critic
 class ExactCritic(Critic):
     exact = True
 
-    def __init__(self, problem: TabularProblem, formulation: str, gamma: float | None):
+    def __init__(self, problem: TabularProblem, formulation, gamma: float | None = None):
         super().__init__(formulation, gamma)
-        self.problem, self.gamma_ihd = problem, gamma
+        self.problem = problem
         self.evaluation: PolicyEvaluation | None = None
 
     def evaluate(self, log_pi: torch.Tensor) -> PolicyEvaluation:
-        self.evaluation = evaluate_policy(self.problem, log_pi, self.formulation, self.gamma_ihd)
+        self.evaluation = evaluate_policy(self.problem, log_pi, self.formulation)
         if self.evaluation.rho is not None:
             self.rho = self.evaluation.rho
         return self.evaluation

@@ -32,8 +32,8 @@ MAX_FEATURES = 5000
 
 
 class LSTDCritic(Critic):
-    def __init__(self, features: torch.Tensor | Callable[[torch.Tensor], torch.Tensor], formulation: str,
-                 gamma: float | None, lam: float = 0.9, ridge: float = 1e-3, memory: float = 0.0,
+    def __init__(self, features: torch.Tensor | Callable[[torch.Tensor], torch.Tensor], formulation,
+                 gamma: float | None = None, lam: float = 0.9, ridge: float = 1e-3, memory: float = 0.0,
                  dim: int | None = None):
         """``features``: an (n, d) table of φ(x) for every tabular state, or a function from
         states (..., state dims) to (..., d) for continuous states (then give ``dim`` = d)."""
@@ -54,7 +54,7 @@ class LSTDCritic(Critic):
                       "N": zeros(1), "Ns": zeros(1)}
 
     def batch_statistics(self, batch: CriticBatch) -> dict[str, torch.Tensor]:
-        g, lam = self.gamma, self.lam
+        g, lam = self.gbar, self.lam
         d = self.w.shape[0]
         A = torch.zeros(d, d, dtype=torch.float64)
         b = torch.zeros(d, dtype=torch.float64)
@@ -91,7 +91,7 @@ class LSTDCritic(Critic):
         d = self.w.shape[0]
         A = S["A"] / N + self.ridge * torch.eye(d, dtype=torch.float64)
         rhs = S["b"] / N + self.ridge * self.w
-        if self.formulation != "ih":
+        if not self.formulation.average_cost:
             self.w = torch.linalg.solve(A, rhs)
             return {}
         psi = S["psi"] / max(float(S["Ns"]), 1.0)

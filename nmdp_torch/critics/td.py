@@ -24,7 +24,7 @@ from .base import Critic, CriticBatch
 
 class TDCritic(Critic):
     def __init__(self, net: nn.Module, featurize: Callable[[torch.Tensor], torch.Tensor],
-                 formulation: str, gamma: float | None, lam: float = 0.9, lr: float = 3e-3,
+                 formulation, gamma: float | None = None, lam: float = 0.9, lr: float = 3e-3,
                  epochs: int = 20, minibatch: int = 4096, generator: torch.Generator | None = None):
         super().__init__(formulation, gamma)
         self.net, self.featurize = net, featurize
@@ -42,7 +42,7 @@ class TDCritic(Critic):
 
     @torch.no_grad()
     def lambda_returns(self, batch: CriticBatch) -> torch.Tensor:
-        g, lam = self.gamma, self.lam
+        g, lam = self.gbar, self.lam
         v_next = self._v(batch.states[:, 1:])
         v_next = torch.where(batch.terminal_next, batch.terminal_value, v_next)
         B, L = batch.active.shape
@@ -56,7 +56,7 @@ class TDCritic(Critic):
         return G
 
     def fit(self, batch: CriticBatch, reuse: bool = True) -> dict[str, float]:
-        if self.formulation == "ih":
+        if self.formulation.average_cost:
             self.rho = self.average_cost(batch)
         mask = batch.active
         x = batch.states[:, :-1][mask]
@@ -78,14 +78,14 @@ class TDCritic(Critic):
                 distributed.all_reduce_mean([p.grad for p in self.net.parameters() if p.grad is not None])
                 self.opt.step()
                 total += float(loss.detach()) * idx.numel()
-        if self.formulation == "ih":
+        if self.formulation.average_cost:
             visited = batch.states[:, :-1][batch.stationary & batch.active]
             with torch.no_grad():
                 t = torch.tensor([float(self._v(visited).sum()), float(visited.shape[0])], dtype=torch.float64)
             distributed.all_reduce_sum(t)
             self.offset = float(t[0] / t[1]) if t[1] > 0 else 0.0
         out = {"critic_td_loss": total / max(1, x.shape[0])}
-        if self.formulation == "ih":
+        if self.formulation.average_cost:
             out["critic_rho"] = self.rho
         return out
 

@@ -36,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from ..formulation import Formulation
 from ..problems.tabular import TabularProblem, reachable_to
 from .linalg import SingularSystemError, SparseSystem
 
@@ -83,7 +84,7 @@ def escape_probability(problem: TabularProblem, log_pi: torch.Tensor) -> torch.T
     return torch.zeros(problem.n, dtype=pi.dtype).index_add(0, problem.edge_row[off], pi[off])
 
 
-def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: str,
+def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: Formulation | str,
                     gamma: float | None = None, visitation: bool = True,
                     v0: torch.Tensor | None = None) -> PolicyEvaluation:
     """v, μ and J of the policy with edge log-probabilities ``log_pi``.
@@ -91,19 +92,20 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     ``visitation=False`` skips μ (one transposed solve) for IHD and FE when only v is needed.
     ``v0``: a guess of v (the previous Newton iterate) that iterative solvers start from.
     """
+    formulation = Formulation.of(formulation, gamma)
     log_pi = log_pi.detach().to(torch.float64)
     c = step_cost(problem, log_pi)
     chain = _Chain(problem, torch.exp(log_pi).numpy())
     cn, mu0 = c.numpy(), problem.mu0.numpy()
     n = problem.n
     t = torch.as_tensor
-    if formulation == "ihd":
+    if formulation.discounted:
         every = np.arange(n)
         x0 = None if v0 is None else v0.numpy()
-        sol = chain.exit_solve(every, cn, visit_source=mu0 if visitation else None, gamma=float(gamma), x0=x0)
+        sol = chain.exit_solve(every, cn, visit_source=mu0 if visitation else None, gamma=formulation.gamma, x0=x0)
         v, mu = sol.x, (sol.visits if visitation else np.full(n, np.nan))
         return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v), method=sol.method)
-    if formulation == "fe":
+    if formulation.first_exit:
         N = problem.nonterminal.numpy()
         vT = problem.terminal_value().numpy()
         b = cn[N] + chain.Pi[N] @ vT          # vT is 0 off the terminals
@@ -118,9 +120,9 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
             occupancy = mu0 + chain.Pi.T @ np.where(np.isfinite(mu), mu, 0.0)
         return PolicyEvaluation(t(v), t(mu), c, J, occupancy=t(occupancy), improper=N[sol.infinite],
                                 method=sol.method)
-    if formulation == "ih":
+    if formulation.average_cost:
         return _average_cost(problem, chain, c)
-    raise ValueError(f"unknown formulation {formulation!r}")
+    raise ValueError(f"formulation {formulation} has no policy evaluation here (fe, ihd, ih)")
 
 
 def _dot_inf(w: np.ndarray, v: np.ndarray) -> float:

@@ -29,6 +29,7 @@ import scipy.sparse as sp
 import torch
 from scipy.sparse import csgraph
 
+from ..formulation import Formulation
 from ..problems.successors import segment_logsumexp
 from ..problems.tabular import TabularProblem
 from .evaluation import NumericalError, evaluate_policy
@@ -50,8 +51,8 @@ class Solution:
     rho: float | None = None  # IH: c*
 
 
-def gbar(formulation: str, gamma: float | None) -> float:
-    return float(gamma) if formulation == "ihd" else 1.0
+def gbar(formulation: Formulation | str, gamma: float | None = None) -> float:
+    return Formulation.of(formulation, gamma).gbar
 
 
 def tilted_log_pi(problem: TabularProblem, f: torch.Tensor) -> torch.Tensor:
@@ -60,24 +61,25 @@ def tilted_log_pi(problem: TabularProblem, f: torch.Tensor) -> torch.Tensor:
     return logits - segment_logsumexp(logits, problem.edge_row, problem.n)[problem.edge_row]
 
 
-def bellman_residual(problem: TabularProblem, v: torch.Tensor, formulation: str,
+def bellman_residual(problem: TabularProblem, v: torch.Tensor, formulation: Formulation | str,
                      gamma: float | None = None, rho: float | None = None) -> torch.Tensor:
     """Residual of the log-space Bellman equation at every relevant state.
 
     FE (non-terminal x): v − q + log G[e^{−v}];  IHD: v − q + log G[e^{−γv}];
     IH: v + c* − q + log G[e^{−v}].
     """
-    g = gbar(formulation, gamma)
+    formulation = Formulation.of(formulation, gamma)
+    g = formulation.gbar
     logG = segment_logsumexp(problem.log_p0 - g * v[problem.indices], problem.edge_row, problem.n)
     r = v - problem.q + logG
-    if formulation == "ih":
+    if formulation.average_cost:
         r = r + rho
-    if formulation == "fe":
+    if formulation.first_exit:
         r = r[problem.nonterminal]
     return r
 
 
-def solve(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
+def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float | None = None, *,
           tol: float = 1e-12, max_newton: int = 100, method: str = "auto") -> Solution:
     """The optimal value, policy and objective of an LMDP (see module docstring).
 
@@ -89,8 +91,9 @@ def solve(problem: TabularProblem, formulation: str, gamma: float | None = None,
     """
     if problem.cost_type != "lmdp":
         raise ValueError("solve() is for LMDP costs; use exact.nmdp.solve for NMDPs")
-    if formulation not in ("fe", "ih", "ihd"):
-        raise ValueError(f"unknown formulation {formulation!r}")
+    formulation = Formulation.of(formulation, gamma)
+    if formulation.finite_horizon:
+        raise ValueError(f"formulation {formulation} has no LMDP solve here (fe, ihd, ih)")
     if method not in ("auto", "direct", "sweep"):
         raise ValueError(f"unknown method {method!r} (auto, direct, sweep)")
     best, failures = None, []
@@ -102,7 +105,7 @@ def solve(problem: TabularProblem, formulation: str, gamma: float | None = None,
         best = sol
     if problem.n <= DIRECT_MAX_N:
         starts = {"fe": [lambda: _fe_z(problem)], "ih": [lambda: _ih_z(problem)],
-                  "ihd": [lambda: (problem.q.clone(), "newton")]}[formulation]
+                  "ihd": [lambda: (problem.q.clone(), "newton")]}[formulation.name]
     else:   # no sparse LU at this size: Newton (AMG / Krylov solves) from the best iterate so far
         starts = [lambda: (best.v.clone(), "sweep")] if best is not None else []
     starts.append(lambda: (_passive_value(problem, formulation, gamma), "passive"))
@@ -140,17 +143,18 @@ SWEEP_MIN_N = 2_000
 
 def _sweep(problem, formulation, gamma, tol) -> "Solution":
     from .sweeping import sweep_solve
-    g = gbar(formulation, gamma)
+    formulation = Formulation.of(formulation, gamma)
+    g = formulation.gbar
     # cheapest-path costs to the exits (IHD, IH: to the cheapest states) order the sweeps
-    targets = problem.terminal.numpy() if formulation == "fe" else (problem.q == problem.q.min()).numpy()
+    targets = problem.terminal.numpy() if formulation.first_exit else (problem.q == problem.q.min()).numpy()
     path = _path_value(problem, targets).numpy()
-    v0 = problem.q.numpy() if formulation == "ihd" else path
+    v0 = problem.q.numpy() if formulation.discounted else path
     v, rho, sweeps = sweep_solve(problem, formulation, gamma, v0, tol=tol, rank=path)
     vt = torch.from_numpy(v)
-    res = bellman_residual(problem, vt, formulation, gamma, rho if formulation == "ih" else None).abs().max().item() \
+    res = bellman_residual(problem, vt, formulation, gamma, rho if formulation.average_cost else None).abs().max().item() \
         if np.all(np.isfinite(v)) else math.inf
     log_pi = tilted_log_pi(problem, g * vt)
-    if formulation == "ih":
+    if formulation.average_cost:
         # v keeps v(x_ref) = 0 at the cheapest state: μ*·v = 0 would need the optimal chain's
         # stationary distribution, a pinned solve whose conditioning is the return time to one
         # state (~n steps on an expander: minutes at 10⁴ states, where the sweeps take seconds)
@@ -158,7 +162,7 @@ def _sweep(problem, formulation, gamma, tol) -> "Solution":
     else:
         objective = float(problem.mu0 @ vt)
     return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=res, iterations=sweeps,
-                    method="sweep", rho=objective if formulation == "ih" else None)
+                    method="sweep", rho=objective if formulation.average_cost else None)
 
 
 ACCEPT = 1e-9                 # verified: max|Bellman residual| ≤ ACCEPT · max(1, max|v|)
@@ -338,13 +342,14 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
 
     Stops at a residual of ``tol`` × max(1, max|v|), or when the residual stops shrinking
     (rounding). The residual reported is that of the v returned."""
-    g = gbar(formulation, gamma)
+    formulation = Formulation.of(formulation, gamma)
+    g = formulation.gbar
 
     def residual(v, rho):
         return bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
 
     rho = None
-    if formulation == "ih":
+    if formulation.average_cost:
         rho = evaluate_policy(problem, tilted_log_pi(problem, g * v), "ih").rho
     res = residual(v, rho)
     best = (res, v, rho)
@@ -368,7 +373,7 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
             stalled += 1
     res, v, rho = best
     log_pi = tilted_log_pi(problem, g * v)
-    if formulation == "ih":
+    if formulation.average_cost:
         ev = evaluate_policy(problem, log_pi, "ih")
         mu = ev.mu
         v = v - float(mu @ v)            # normalised so that μ*·v = 0 (the residual is shift-invariant)
@@ -381,7 +386,7 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
                     iterations=it, method=method, rho=rho)
 
 
-def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
+def solve_by_iteration(problem: TabularProblem, formulation: Formulation | str, gamma: float | None = None, *,
                        tol: float = 1e-10, max_iterations: int = 200_000, v0: torch.Tensor | None = None,
                        progress=None) -> Solution:
     """The same optimum by fixed-point iteration in log space, for problems whose sparse LU
@@ -398,12 +403,13 @@ def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float |
     """
     if problem.cost_type != "lmdp":
         raise ValueError("solve_by_iteration() is for LMDP costs")
-    g = gbar(formulation, gamma)
+    formulation = Formulation.of(formulation, gamma)
+    g = formulation.gbar
     q = problem.q.numpy()
-    term = problem.terminal.numpy() if formulation == "fe" else np.zeros(problem.n, dtype=bool)
+    term = problem.terminal.numpy() if formulation.first_exit else np.zeros(problem.n, dtype=bool)
     v = q.copy() if v0 is None else np.asarray(v0, dtype=np.float64).copy()
     v[term] = q[term]
-    ref = int(np.argmin(np.where(term, np.inf, q))) if formulation == "ih" else 0
+    ref = int(np.argmin(np.where(term, np.inf, q))) if formulation.average_cost else 0
     res, rho = np.inf, None
 
     indptr, cols = problem.indptr.numpy(), problem.indices.numpy()
@@ -419,7 +425,7 @@ def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float |
     for it in range(1, max_iterations + 1):
         tv = T(v)
         tv[term] = q[term]
-        if formulation == "ih":
+        if formulation.average_cost:
             rho = float(tv[ref] - v[ref])
             tv -= tv[ref]
             r = np.abs(tv - v).max()
@@ -436,6 +442,6 @@ def solve_by_iteration(problem: TabularProblem, formulation: str, gamma: float |
         res = r
     vt = torch.from_numpy(v)
     log_pi = tilted_log_pi(problem, g * vt)
-    objective = rho if formulation == "ih" else float(problem.mu0 @ vt)
+    objective = rho if formulation.average_cost else float(problem.mu0 @ vt)
     return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=float(res),
                     iterations=it, method="value-iteration", rho=rho)

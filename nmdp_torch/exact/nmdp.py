@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..formulation import Formulation
 from ..problems.tabular import TabularProblem
 
 
@@ -33,20 +34,21 @@ def _min_over_successors(problem: TabularProblem, values_on_edges: np.ndarray) -
     return np.minimum.reduceat(values_on_edges, problem.indptr.numpy()[:-1])
 
 
-def solve(problem: TabularProblem, formulation: str, gamma: float | None = None, *,
+def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float | None = None, *,
           tol: float = 1e-12, max_iter: int = 1_000_000) -> NMDPInfimum:
+    formulation = Formulation.of(formulation, gamma)
     q_next = problem.q.numpy()[problem.indices.numpy()]
     cols = problem.indices.numpy()
     n = problem.n
     v = np.zeros(n)
     terminal = problem.terminal.numpy()
     for it in range(1, max_iter + 1):
-        if formulation == "fe":
+        if formulation.first_exit:
             new = _min_over_successors(problem, q_next + v[cols])
             new[terminal] = 0.0
-        elif formulation == "ihd":
-            new = _min_over_successors(problem, q_next + gamma * v[cols])
-        elif formulation == "ih":
+        elif formulation.discounted:
+            new = _min_over_successors(problem, q_next + formulation.gamma * v[cols])
+        elif formulation.average_cost:
             Tv = _min_over_successors(problem, q_next + v[cols])
             diff = Tv - v
             if diff.max() - diff.min() < tol:
@@ -56,8 +58,8 @@ def solve(problem: TabularProblem, formulation: str, gamma: float | None = None,
             new = 0.5 * v + 0.5 * Tv   # aperiodicity transform: same gain, converges
             new -= new[0]
         else:
-            raise ValueError(formulation)
-        if formulation != "ih" and np.abs(new - v).max() < tol * max(1.0, np.abs(new).max()):
+            raise ValueError(f"formulation {formulation} has no NMDP infimum here (fe, ihd, ih)")
+        if not formulation.average_cost and np.abs(new - v).max() < tol * max(1.0, np.abs(new).max()):
             v = new
             return NMDPInfimum(torch.from_numpy(v), float(problem.mu0.numpy() @ v), it,
                                float(np.abs(new - v).max()))

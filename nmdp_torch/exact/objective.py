@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import torch
 
+from ..formulation import Formulation
 from ..problems.tabular import TabularProblem
 
 MAX_DENSE_N = 5000
@@ -21,9 +22,10 @@ def dense_policy(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
     return Pi.index_put((problem.edge_row, problem.indices), torch.exp(log_pi))
 
 
-def exact_objective(problem: TabularProblem, log_pi: torch.Tensor, formulation: str,
+def exact_objective(problem: TabularProblem, log_pi: torch.Tensor, formulation: Formulation | str,
                     gamma: float | None = None) -> torch.Tensor:
     """J of the policy with edge log-probabilities ``log_pi`` (differentiable)."""
+    formulation = Formulation.of(formulation, gamma)
     n = problem.n
     if n > MAX_DENSE_N:
         raise ValueError(f"exact_objective is dense; n={n} > {MAX_DENSE_N}")
@@ -35,17 +37,17 @@ def exact_objective(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     else:
         c = Pi @ problem.q
     I = torch.eye(n, dtype=Pi.dtype)
-    if formulation == "ihd":
-        v = torch.linalg.solve(I - gamma * Pi, c)
+    if formulation.discounted:
+        v = torch.linalg.solve(I - formulation.gamma * Pi, c)
         return problem.mu0 @ v
-    if formulation == "fe":
+    if formulation.first_exit:
         N = problem.nonterminal
         T = torch.nonzero(problem.terminal).squeeze(-1)
         vT = problem.terminal_value()[T]
         PiN = Pi[N]
         v_N = torch.linalg.solve(I[: N.numel(), : N.numel()] - PiN[:, N], c[N] + PiN[:, T] @ vT)
         return problem.mu0[N] @ v_N + problem.mu0[T] @ vT
-    if formulation == "ih":
+    if formulation.average_cost:
         # μ(I − Π) = 0 with one equation replaced by Σμ = 1 (any one: the chain is unichain).
         A = (I - Pi).T.clone()
         A[0] = 1.0
@@ -53,4 +55,4 @@ def exact_objective(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
         b[0] = 1.0
         mu = torch.linalg.solve(A, b)
         return mu @ c
-    raise ValueError(f"unknown formulation {formulation!r}")
+    raise ValueError(f"formulation {formulation} has no exact objective here (fe, ihd, ih)")

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from ..checkpoint import write_json
+from ..formulation import Formulation
 from ..problems.pendulum import asset_path
 from ..problems.pendulum_lmdp import PendulumLMDP
 from ..problems.tabular import TabularProblem
@@ -75,15 +76,17 @@ def refine(problem: PendulumLMDP, formulation: str, gamma: float | None, d_omega
         if change is not None and change < target and len(rows) >= min_grids:
             break
     last = rows[-1]
-    return {"formulation": formulation, "gamma": gamma, "optimum_discretised": last["optimum"],
+    formulation = Formulation.of(formulation, gamma)
+    return {"formulation": formulation.name, "gamma": formulation.gamma, "optimum_discretised": last["optimum"],
             "grid": last["grid"], "d_omega": last["d_omega"], "converged": bool(
                 last["relative_change"] is not None and last["relative_change"] < target),
             "target": target, "refinement": rows}
 
 
 # ---------------------------------------------------------------------- the cache
-def _key(problem: PendulumLMDP, formulation: str, gamma: float | None) -> dict:
-    return {**problem.settings(), "formulation": formulation, "gamma": gamma if formulation == "ihd" else None}
+def _key(problem: PendulumLMDP, formulation, gamma: float | None) -> dict:
+    formulation = Formulation.of(formulation, gamma)
+    return {**problem.settings(), "formulation": formulation.name, "gamma": formulation.gamma}
 
 
 def _same(a: dict, b: dict) -> bool:

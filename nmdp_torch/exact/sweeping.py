@@ -23,6 +23,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ..formulation import Formulation
+
 
 @njit(cache=True)
 def _sweep(order, indptr, indices, log_p0, q, v, g, rho, fixed):   # pragma: no cover (compiled)
@@ -79,22 +81,23 @@ def _renumbered(problem, rank: np.ndarray):
     return perm, inv, new_ptr, inv[problem.indices.numpy()[edges]], problem.log_p0.numpy()[edges]
 
 
-def sweep_solve(problem, formulation: str, gamma: float | None, v0: np.ndarray, *, tol: float = 1e-12,
+def sweep_solve(problem, formulation, gamma: float | None, v0: np.ndarray, *, tol: float = 1e-12,
                 max_sweeps: int = 20000, rank: np.ndarray | None = None):
     """Symmetric ordered Gauss–Seidel value iteration from ``v0``: states renumbered by
     ``rank`` (default: v0; a proxy for v* such as the cheapest-path cost), swept forward
     (downhill information travels outward in one sweep) and backward in turn, Anderson-
     accelerated for IHD. Returns (v, ρ, sweeps); stops when a double sweep changes no value
     by more than ``tol`` × max(1, max|v|)."""
-    g = float(gamma) if formulation == "ihd" else 1.0
+    formulation = Formulation.of(formulation, gamma)
+    g = formulation.gbar
     perm, inv, indptr, indices, log_p0 = _renumbered(problem, np.asarray(v0 if rank is None else rank))
     q = problem.q.numpy()[perm]
-    fixed = (problem.terminal.numpy()[perm].copy() if formulation == "fe"
+    fixed = (problem.terminal.numpy()[perm].copy() if formulation.first_exit
              else np.zeros(problem.n, dtype=bool))
     v = np.array(v0, dtype=np.float64)[perm]
     v[fixed] = q[fixed]
     rho = 0.0
-    ref = int(np.argmin(q)) if formulation == "ih" else -1
+    ref = int(np.argmin(q)) if formulation.average_cost else -1
     if ref >= 0:
         fixed[ref] = True
         v -= v[ref]
@@ -121,7 +124,7 @@ def sweep_solve(problem, formulation: str, gamma: float | None, v0: np.ndarray, 
     # does not shrink the fixed-point residual: plain sweeps are the safe fallback
     # (measured: 4× fewer sweeps for discounting, where plain sweeps contract only by ~γ;
     # none for first exit and average cost, where the ordering already carries the values)
-    memory, dF, dG = (5 if formulation == "ihd" else 0), [], []
+    memory, dF, dG = (5 if formulation.discounted else 0), [], []
     sweeps, g_prev, f_prev, best = max_sweeps, None, None, math.inf
     for it in range(1, max_sweeps // 2 + 1):
         gv, rho = double_sweep(v)

@@ -25,6 +25,7 @@ from typing import Sequence
 
 import torch
 
+from ..formulation import Formulation
 from ..problems.successors import Successors
 
 
@@ -126,13 +127,13 @@ class Visitation:
     weights: torch.Tensor
 
 
-def exact_visitation(problem, evaluation, formulation: str) -> Visitation:
+def exact_visitation(problem, evaluation, formulation: Formulation | str) -> Visitation:
     """Every state with its exact μ (FE: non-terminal states only)."""
-    states = problem.nonterminal if formulation == "fe" else torch.arange(problem.n)
+    states = problem.nonterminal if Formulation.of(formulation).first_exit else torch.arange(problem.n)
     return Visitation(states, evaluation.mu[states])
 
 
-def sampled_visitation(traj, formulation: str, gamma: float | None, n: int) -> Visitation:
+def sampled_visitation(traj, formulation: Formulation | str, gamma: float | None, n: int) -> Visitation:
     """Monte-Carlo μ from on-policy rollouts (:class:`~nmdp_torch.rollouts.tabular.Trajectories`):
 
     IHD: Σ_t γ^t 1[x_t = x] averaged over rollouts (unnormalised, as Theorem 5 needs);
@@ -140,28 +141,28 @@ def sampled_visitation(traj, formulation: str, gamma: float | None, n: int) -> V
     IH: the fraction of post-burn-in steps spent in x.
     Visits are pooled per state, so each distinct state's successors are enumerated once.
     """
-    w = traj.visit_weights(formulation, gamma)
+    w = Formulation.of(formulation, gamma).visit_weights(traj.active, traj.burn_in)
     mu = torch.zeros(n, dtype=w.dtype).index_add(0, traj.states[:, :-1].reshape(-1), w.reshape(-1))
     states = torch.nonzero(mu > 0).squeeze(-1)
     return Visitation(states, mu[states])
 
 
 def tabular_gradient(estimator: str, policy, problem, visitation: Visitation, v: torch.Tensor,
-                     formulation: str, gamma: float | None, params,
+                     formulation: Formulation | str, gamma: float | None, params,
                      succ: Successors | None = None) -> list[torch.Tensor]:
     """Wire a tabular problem into the estimators: enumerate Next(x) of the visited states
     and look up v and ℓ there."""
+    form = Formulation.of(formulation, gamma)
     succ = problem.successors(visitation.states) if succ is None else succ
     v_next = v[succ.next]
     cost = dict(cost_type=problem.cost_type, cost_next=problem.q[succ.next])
-    g = gamma if formulation == "ihd" else 1.0
     mu = visitation.weights
     if estimator == "theorem8":
         if not getattr(policy, "is_tilted", False):
             raise ValueError("estimator=theorem8 needs a tilted policy; use estimator=state_value")
-        return theorem8_gradient(policy, succ, mu, v_next, g, params, **cost)
-    if formulation == "ihd":
-        return theorem5_ihd_gradient(policy, succ, mu, v_next, gamma, params, **cost)
-    if formulation == "fe":
+        return theorem8_gradient(policy, succ, mu, v_next, form.gbar, params, **cost)
+    if form.discounted:
+        return theorem5_ihd_gradient(policy, succ, mu, v_next, form.gamma, params, **cost)
+    if form.first_exit:
         return theorem6_fe_gradient(policy, succ, mu, v_next, params, **cost)
     return theorem7_ih_gradient(policy, succ, mu, v_next, params, **cost)

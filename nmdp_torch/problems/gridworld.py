@@ -12,6 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ConfigError
+from ..formulation import Formulation
 from .tabular import TabularProblem, make_problem
 
 MOVES = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))  # stay, up, down, left, right
@@ -89,7 +90,7 @@ def grid_world(height: int = 10, width: int = 10, *, layout: str = "open", map: 
         rows.append(np.flatnonzero(ok))
         cols.append(state_of[r2[ok], c2[ok]])
     rows, cols = np.concatenate(rows), np.concatenate(cols)
-    terminal = goal_state if formulation == "fe" else np.zeros(n, dtype=bool)
+    terminal = goal_state if Formulation.of(formulation).first_exit else np.zeros(n, dtype=bool)
     keep = ~terminal[rows]
     rows, cols = rows[keep], cols[keep]
     t = np.flatnonzero(terminal)

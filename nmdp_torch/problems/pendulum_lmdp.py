@@ -44,6 +44,7 @@ import scipy.sparse as sp
 import torch
 
 from ..errors import ConfigError
+from ..formulation import Formulation
 from .pendulum import PendulumSim, features, wrap_angle
 from .successors import Successors
 from .tabular import TabularProblem, make_problem
@@ -213,7 +214,7 @@ class PendulumLMDP:
         rows = np.repeat(np.arange(n), ks.shape[1])
         cols, vals = cols.ravel(), mass.ravel()
         states = torch.from_numpy(np.stack([A, W], -1))
-        terminal = self.is_terminal(states).numpy() & (formulation == "fe")
+        terminal = self.is_terminal(states).numpy() & Formulation.of(formulation).first_exit
         keep = (vals > 0) & ~terminal[rows]
         t = np.nonzero(terminal)[0]                     # terminal states absorb
         P0 = sp.csr_matrix((np.concatenate([vals[keep], np.ones(t.size)]),

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import torch
 
+from ..formulation import Formulation
 from .pendulum_viz import animate
 
 __all__ = ["animate", "plot_evaluation"]
@@ -20,7 +21,7 @@ def _segments(alpha: np.ndarray, omega: np.ndarray):
     return zip(np.split(alpha, cut), np.split(omega, cut))
 
 
-def plot_evaluation(problem, policy, critic, grid, traj, formulation: str, path: str) -> str:
+def plot_evaluation(problem, policy, critic, grid, traj, formulation, path: str) -> str:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -32,16 +33,17 @@ def plot_evaluation(problem, policy, critic, grid, traj, formulation: str, path:
     with torch.no_grad():
         f = policy.f(X).reshape(A.shape)
         v = critic.values(X).reshape(A.shape)
-    if formulation == "ih":
+    differential = Formulation.of(formulation).average_cost   # values up to a constant
+    if differential:
         v = v - v.mean()
     tab, sol = grid.problem, grid.solution
     na, nw = tab.grid_shape
     v_star = sol.v.reshape(na, nw).numpy()
     alphas, omegas = tab.extras["alphas"], tab.extras["omegas"]
-    if formulation == "ih":
+    if differential:
         v_star = v_star - v_star.mean()
     fig, axes = plt.subplots(2, 2, figsize=(12, 9))
-    value = "relative value (− mean)" if formulation == "ih" else "value (expected cost-to-go)"
+    value = "relative value (− mean)" if differential else "value (expected cost-to-go)"
     panels = [(axes[0, 0], a, w, f.numpy(), "learned tilt f_θ(α, ω)", "tilt f_θ: Π ∝ P0 exp(−f_θ)"),
               (axes[0, 1], a, w, v.numpy(), "learned value v (critic)", f"v, {value}"),
               (axes[1, 0], torch.from_numpy(alphas), torch.from_numpy(omegas), v_star,

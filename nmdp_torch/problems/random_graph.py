@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from ..formulation import Formulation
 from .tabular import TabularProblem, make_problem
 
 
@@ -21,7 +22,7 @@ def random_graph(n: int = 100, degree: int = 4, *, seed: int = 0, num_terminal: 
                           rng.integers(0, n, size=(n, degree))], axis=1).ravel()
     w = rng.uniform(0.2, 1.0, size=src.size)
     terminal = np.zeros(n, dtype=bool)
-    if formulation == "fe":
+    if Formulation.of(formulation).first_exit:
         terminal[rng.choice(n, size=min(num_terminal, n - 1), replace=False)] = True
         # terminal rows become absorbing (kept vectorised: this builds 10⁷-state graphs)
         keep = ~terminal[src]

@@ -24,6 +24,7 @@ import torch
 from scipy.sparse import csgraph
 
 from ..errors import ConfigError, ProblemError
+from ..formulation import Formulation
 from .successors import Successors
 
 ROW_SUM_TOL = 1e-9
@@ -161,10 +162,10 @@ class TabularProblem:
         _first_bad("terminal", self.terminal & ~absorbing,
                    "is terminal but its P0 row is not absorbing (P0(x|x) = 1)")
         if formulation is not None:
-            validate_formulation(formulation, gamma)
-            if formulation == "fe":
+            form = validate_formulation(formulation, gamma)
+            if form.first_exit:
                 self._validate_first_exit()
-            if formulation == "ih":
+            if form.average_cost:
                 self._validate_unichain()
         if self.cost_type not in ("lmdp", "nmdp"):
             raise ProblemError("cost_type", f"must be 'lmdp' or 'nmdp', got {self.cost_type!r}")
@@ -200,11 +201,14 @@ def _first_bad(name: str, mask: torch.Tensor, what: str) -> None:
         raise ProblemError(name, what, int(torch.nonzero(mask)[0]))
 
 
-def validate_formulation(formulation: str, gamma: float | None) -> None:
-    if formulation not in FORMULATIONS:
-        raise ConfigError(f"formulation must be one of {FORMULATIONS} for a tabular problem, got {formulation!r}")
-    if formulation == "ihd" and (gamma is None or not (0.0 < float(gamma) < 1.0)):
-        raise ConfigError(f"formulation.gamma: must lie in (0, 1) for the discounted formulation, got {gamma}")
+def validate_formulation(formulation: Formulation | str, gamma: float | None) -> Formulation:
+    name = formulation.name if isinstance(formulation, Formulation) else str(getattr(formulation, "value", formulation))
+    if name not in FORMULATIONS:
+        raise ConfigError(f"formulation must be one of {FORMULATIONS} for a tabular problem, got {name!r}")
+    form = Formulation.of(formulation, gamma)
+    if form.discounted and (form.gamma is None or not (0.0 < form.gamma < 1.0)):
+        raise ConfigError(f"formulation.gamma: must lie in (0, 1) for the discounted formulation, got {form.gamma}")
+    return form
 
 
 def validate_csr_structure(indptr: np.ndarray, indices: np.ndarray, n: int) -> None:

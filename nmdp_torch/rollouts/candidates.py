@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..formulation import Formulation
 from ..logger import progress as show_progress
 from ..problems.successors import Successors
 from .tabular import Trajectories
@@ -37,12 +38,12 @@ class CandidateTrajectories(Trajectories):
         """Expected per-step cost q(x_t) + KL at every step (B, L) (0 after an exit)."""
         return (self.q + self.kl) * self.active
 
-    def source_weights(self, formulation: str, gamma: float | None) -> torch.Tensor:
+    def source_weights(self, formulation: Formulation | str, gamma: float | None = None) -> torch.Tensor:
         """μ weight of each source of ``succ`` (Monte-Carlo visitation, see ``visit_weights``)."""
         return self.visit_weights(formulation, gamma)[self.active]
 
 
-def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formulation: str,
+def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formulation: Formulation | str,
                                   scheme: str, M: int, generator: torch.Generator | None = None, *,
                                   burn_in: int = 0, start: torch.Tensor | None = None,
                                   keep_candidates: bool = True, kl_nodes: int | None = None,
@@ -55,7 +56,7 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
     sampling candidates (evaluation: an accurate KL whatever the sampling scheme).
     ``progress``: a label; the steps then show progress with ETA (evaluations take minutes).
     """
-    fe = formulation == "fe"
+    fe = Formulation.of(formulation).first_exit
     x = problem.initial_states(num) if start is None else start.clone()
     live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
     states, active, qs, kls, exits, nexts, bases = [x], [], [], [], [], [], []

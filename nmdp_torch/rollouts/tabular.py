@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..formulation import Formulation
 from ..problems.tabular import TabularProblem
 
 
@@ -29,16 +30,10 @@ class Trajectories:
     def num_transitions(self) -> int:
         return int(self.active.sum())
 
-    def visit_weights(self, formulation: str, gamma: float | None) -> torch.Tensor:
-        """Monte-Carlo weight of each source state x_t (B, L), whose per-state sums estimate μ."""
-        B, L = self.active.shape
-        w = self.active.to(torch.float64) / B
-        if formulation == "ihd":
-            return w * gamma ** torch.arange(L, dtype=torch.float64)
-        if formulation == "ih":
-            keep = torch.arange(L) >= self.burn_in
-            return w * keep / max(1, L - self.burn_in)
-        return w
+    def visit_weights(self, formulation: Formulation | str, gamma: float | None = None) -> torch.Tensor:
+        """Monte-Carlo weight of each source state x_t (B, L), whose per-state sums estimate μ
+        (:meth:`Formulation.visit_weights`)."""
+        return Formulation.of(formulation, gamma).visit_weights(self.active, self.burn_in)
 
 
 class EdgeSampler:
@@ -67,7 +62,7 @@ def sample_initial(problem: TabularProblem, num: int, generator: torch.Generator
 
 
 def sample_trajectories(problem: TabularProblem, log_pi: torch.Tensor, num: int, horizon: int,
-                        formulation: str, generator: torch.Generator | None = None, *,
+                        formulation: Formulation | str, generator: torch.Generator | None = None, *,
                         burn_in: int = 0, start: torch.Tensor | None = None) -> Trajectories:
     """``num`` rollouts of at most ``horizon`` steps from μ0 (or ``start``).
 
@@ -76,7 +71,7 @@ def sample_trajectories(problem: TabularProblem, log_pi: torch.Tensor, num: int,
     """
     sampler = EdgeSampler(problem, log_pi)
     x = sample_initial(problem, num, generator) if start is None else start.clone()
-    fe = formulation == "fe"
+    fe = Formulation.of(formulation).first_exit
     live = ~problem.terminal[x] if fe else torch.ones(num, dtype=torch.bool)
     states, active = [x], []
     for _ in range(horizon):

@@ -30,6 +30,7 @@ from ..config import value
 from ..critics import CriticBatch, build_tabular_critic
 from ..errors import ConfigError
 from ..exact import lmdp, nmdp
+from ..formulation import Formulation
 from ..exact.evaluation import NumericalError, escape_probability, evaluate_policy, step_cost
 from ..gradients.infinite_horizon import (exact_visitation, sampled_visitation, tabular_gradient,
                                          theorem8_w)
@@ -64,15 +65,13 @@ class ActorCriticTrainer(Trainer):
 
     def __init__(self, cfg, run_dir):
         super().__init__(cfg, run_dir)
-        self.formulation = value(cfg.formulation.name)
-        self.gamma = float(cfg.formulation.gamma) if self.formulation == "ihd" else None
-        self.gbar = self.gamma if self.formulation == "ihd" else 1.0
+        self.formulation = Formulation.from_config(cfg.formulation)
         self.problem = build_tabular_problem(cfg.problem, cfg.formulation)
         self.optimum = self._solve_optimum()
         torch.manual_seed(cfg.seed)                      # MLP initialisation
         self.policy = build_tabular_policy(cfg.policy, self.problem)
         self.params = list(self.policy.parameters())
-        self.critic = build_tabular_critic(cfg.critic, self.problem, self.formulation, self.gamma, cfg.seed)
+        self.critic = build_tabular_critic(cfg.critic, self.problem, self.formulation, cfg.seed)
         self.estimator = value(cfg.algo.estimator)
         if self.estimator == "theorem8" and not getattr(self.policy, "is_tilted", False):
             raise ConfigError(f"policy={cfg.policy.name} is not a tilt of P0, so Theorem 8 does not apply; "
@@ -95,8 +94,8 @@ class ActorCriticTrainer(Trainer):
     def _solve_optimum(self):
         p = self.problem
         if p.cost_type == "lmdp":
-            return lmdp.solve(p, self.formulation, self.gamma)
-        return nmdp.solve(p, self.formulation, self.gamma)   # the infimum over tilts (not attained)
+            return lmdp.solve(p, self.formulation)
+        return nmdp.solve(p, self.formulation)   # the infimum over tilts (not attained)
 
     # ------------------------------------------------------------------ one iteration
     def train_step(self, iteration: int) -> dict[str, float]:
@@ -145,13 +144,13 @@ class ActorCriticTrainer(Trainer):
             self.samples += traj.num_transitions
             reuse = self.last_step_kl <= float(self.cfg.critic.get("memory_max_kl", math.inf))
             info.update(self.critic.fit(self.critic_batch(traj, log_pi), reuse=reuse))
-            visitation = sampled_visitation(traj, self.formulation, self.gamma, self.problem.n)
+            visitation = sampled_visitation(traj, self.formulation, None, self.problem.n)
             v = self.value_table()
-            if self.formulation == "fe":
+            if self.formulation.first_exit:
                 info["exit_fraction"] = float(traj.exited.double().mean())
         succ = self.problem.successors(visitation.states)
         grads = tabular_gradient(self.estimator, self.policy, self.problem, visitation, v,
-                                 self.formulation, self.gamma, self.params, succ=succ)
+                                 self.formulation, None, self.params, succ=succ)
         distributed.all_reduce_mean(grads)
         wd = float(self.cfg.algo.weight_decay)
         if wd:
@@ -161,7 +160,7 @@ class ActorCriticTrainer(Trainer):
         w = None   # the table closed form F⁻¹g = −w holds without a penalty only
         if getattr(self.policy, "is_tilted", False) and not wd:
             with torch.no_grad():
-                w = theorem8_w(self.policy.f(torch.arange(self.problem.n)), v, self.gbar,
+                w = theorem8_w(self.policy.f(torch.arange(self.problem.n)), v, self.formulation.gbar,
                                self.problem.cost_type, self.problem.q)
         info["grad_norm"] = math.sqrt(sum(float((g * g).sum()) for g in grads))
         return GradientStep(grads, succ, visitation.weights, w, objective, info)
@@ -170,7 +169,7 @@ class ActorCriticTrainer(Trainer):
         a = self.cfg.algo
         gen = generator(self.cfg.seed, "rollout", self.rank, iteration)
         return sample_trajectories(self.problem, log_pi, a.num_trajectories, a.horizon, self.formulation,
-                                   gen, burn_in=a.burn_in if self.formulation == "ih" else 0)
+                                   gen, burn_in=self.formulation.burn_in(a.burn_in))
 
     def critic_batch(self, traj: Trajectories, log_pi: torch.Tensor) -> CriticBatch:
         """Per-step costs: the exact expected cost c_Π(x_t) of each visited state (MATH.md §6:
@@ -178,7 +177,7 @@ class ActorCriticTrainer(Trainer):
         p = self.problem
         c = step_cost(p, log_pi)
         x, x_next = traj.states[:, :-1], traj.states[:, 1:]
-        term = p.terminal[x_next] & traj.active if self.formulation == "fe" else torch.zeros_like(traj.active)
+        term = self.formulation.exits(p.terminal[x_next]) & traj.active
         L = traj.active.shape[1]
         stationary = (torch.arange(L) >= traj.burn_in).expand_as(traj.active)
         return CriticBatch(traj.states, traj.active, c[x], term, p.terminal_value()[x_next], stationary)
@@ -186,7 +185,7 @@ class ActorCriticTrainer(Trainer):
     def value_table(self) -> torch.Tensor:
         """v at every state, with the known terminal value on first-exit terminals."""
         v = self.critic.values(torch.arange(self.problem.n))
-        if self.formulation == "fe":
+        if self.formulation.first_exit:
             v = torch.where(self.problem.terminal, self.problem.terminal_value(), v)
         return v
 
@@ -212,7 +211,7 @@ class ActorCriticTrainer(Trainer):
           exactly; it catches the traps that no single state shows (a nearly closed cluster).
         """
         a, p = self.cfg.algo, self.problem
-        min_escape = a.min_escape if self.formulation == "fe" else None
+        min_escape = a.min_escape if self.formulation.first_exit else None
         ratio = a.max_objective_ratio
         if min_escape is None and ratio is None:
             return None
@@ -221,7 +220,7 @@ class ActorCriticTrainer(Trainer):
         J_before = None
         if ratio is not None:
             J_before = self._last_objective if self._last_objective_iteration == self.iteration else \
-                evaluate_policy(p, log_pi, self.formulation, self.gamma, visitation=False).objective
+                evaluate_policy(p, log_pi, self.formulation, visitation=False).objective
 
         def refuse() -> bool:
             new = self.edge_log_probs()
@@ -231,7 +230,7 @@ class ActorCriticTrainer(Trainer):
                     return True
             if ratio is not None:
                 try:
-                    J = evaluate_policy(p, new, self.formulation, self.gamma, visitation=False).objective
+                    J = evaluate_policy(p, new, self.formulation, visitation=False).objective
                 except NumericalError:
                     return True
                 if not math.isfinite(J) or J > J_before + (ratio - 1.0) * max(abs(J_before), 1e-12):
@@ -261,7 +260,7 @@ class ActorCriticTrainer(Trainer):
         return 0.0, J
 
     def exact_objective(self) -> float:
-        J = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation, self.gamma).objective
+        J = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation).objective
         wd = float(self.cfg.algo.weight_decay)
         return J + 0.5 * wd * sum(float((p.detach() ** 2).sum()) for p in self.params) if wd else J
 
@@ -280,13 +279,13 @@ class ActorCriticTrainer(Trainer):
 
     # ------------------------------------------------------------------ exact monitoring
     def exact_scalars(self, log_pi: torch.Tensor) -> dict[str, float]:
-        ev = evaluate_policy(self.problem, log_pi, self.formulation, self.gamma)
+        ev = evaluate_policy(self.problem, log_pi, self.formulation)
         out = {"objective": ev.objective, "relative_gap": self.relative_gap(ev.objective)}
         mu = ev.mu / ev.mu.sum()
         out["kl_per_step"] = float(mu @ (ev.cost - (self.problem.q if self.problem.cost_type == "lmdp" else 0)))
         if not self.critic.exact and self.iteration > 0:
             v_c, v_x = self.value_table(), ev.v
-            if self.formulation == "ih":  # differential values: compare up to the constant
+            if self.formulation.average_cost:  # differential values: compare up to the constant
                 v_c = v_c - mu @ v_c
             out["critic_error"] = float(torch.sqrt(mu @ (v_c - v_x) ** 2))
         # J ≥ J* for every policy: a logged objective below the optimum is a bug, not news
@@ -309,9 +308,9 @@ class ActorCriticTrainer(Trainer):
         return self.critic.exact and scalars.get("relative_decrease", 1.0) <= CONVERGED
 
     def final_metrics(self) -> dict[str, Any]:
-        ev = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation, self.gamma)
+        ev = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation)
         return {"objective": ev.objective, "optimum": self.optimum.objective,
-                "relative_gap": self.relative_gap(ev.objective), "formulation": self.formulation,
+                "relative_gap": self.relative_gap(ev.objective), "formulation": self.formulation.name,
                 "problem": self.problem.name, "num_states": self.problem.n,
                 "cost_type": self.problem.cost_type,
                 "optimum_attained_by_family": self.problem.cost_type == "lmdp"}
@@ -341,18 +340,17 @@ class ActorCriticTrainer(Trainer):
         from ..rollouts.tabular import sample_trajectories
         p, f = self.problem, self.formulation
         log_pi = self.edge_log_probs()
-        ev = evaluate_policy(p, log_pi, f, self.gamma)
+        ev = evaluate_policy(p, log_pi, f)
         gen = generator(eval_cfg.seed, "eval")
         a = self.cfg.algo
-        horizon = max(a.horizon, 1000) if f == "fe" else a.horizon
-        traj = sample_trajectories(p, log_pi, eval_cfg.num_rollouts, horizon, f, gen,
-                                   burn_in=a.burn_in if f == "ih" else 0)
-        mc, se = monte_carlo_objective(p, traj, log_pi, f, self.gamma)
+        horizon = max(a.horizon, 1000) if f.first_exit else a.horizon
+        traj = sample_trajectories(p, log_pi, eval_cfg.num_rollouts, horizon, f, gen, burn_in=f.burn_in(a.burn_in))
+        mc, se = monte_carlo_objective(p, traj, log_pi, f)
         metrics = {"objective": ev.objective, "optimum": self.optimum.objective,
                    "relative_gap": self.relative_gap(ev.objective),
                    "objective_monte_carlo": mc, "objective_monte_carlo_stderr": se,
-                   "num_rollouts": int(eval_cfg.num_rollouts), "formulation": f}
-        if f == "fe":
+                   "num_rollouts": int(eval_cfg.num_rollouts), "formulation": f.name}
+        if f.first_exit:
             metrics["exit_fraction"] = float(traj.exited.double().mean())
         best = None   # an NMDP's infimum is attained by no tilted policy: nothing to sample
         if hasattr(self.optimum, "log_pi"):
@@ -398,11 +396,12 @@ def trust_region_step(params: list[torch.Tensor], direction: list[torch.Tensor],
     return eta
 
 
-def monte_carlo_objective(problem, traj: Trajectories, log_pi: torch.Tensor, formulation: str,
-                          gamma: float | None) -> tuple[float, float]:
+def monte_carlo_objective(problem, traj: Trajectories, log_pi: torch.Tensor, formulation: Formulation | str,
+                          gamma: float | None = None) -> tuple[float, float]:
     """J estimated from sampled trajectories alone, with its standard error.
 
-    Per-step cost: q(x) + log Π/P0 of the sampled transition (LMDP), q(x') (NMDP).
+    Per-step cost: q(x) + log Π/P0 of the sampled transition (LMDP), q(x') (NMDP); each run's
+    objective from them by :meth:`Formulation.per_run_cost` (FE: plus the terminal value reached).
     """
     x, x_next = traj.states[:, :-1], traj.states[:, 1:]
     edge = problem.edge_index(x, x_next)
@@ -411,12 +410,7 @@ def monte_carlo_objective(problem, traj: Trajectories, log_pi: torch.Tensor, for
     else:
         c = problem.q[x_next]
     c = c * traj.active
-    B, L = c.shape
-    if formulation == "ihd":
-        per_run = (c * gamma ** torch.arange(L, dtype=torch.float64)).sum(1)
-    elif formulation == "fe":
-        per_run = c.sum(1) + problem.terminal_value()[traj.states[:, -1]] * traj.exited
-    else:
-        keep = torch.arange(L) >= traj.burn_in
-        per_run = (c * keep).sum(1) / max(1, L - traj.burn_in)
-    return float(per_run.mean()), float(per_run.std() / math.sqrt(B))
+    form = Formulation.of(formulation, gamma)
+    terminal = problem.terminal_value()[traj.states[:, -1]] * traj.exited if form.first_exit else None
+    per_run = form.per_run_cost(c, traj.burn_in, terminal)
+    return float(per_run.mean()), float(per_run.std() / math.sqrt(c.shape[0]))

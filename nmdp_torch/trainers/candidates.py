@@ -30,6 +30,7 @@ from .. import distributed
 from ..config import value
 from ..critics import CriticBatch, build_continuous_critic
 from ..errors import ConfigError
+from ..formulation import Formulation
 from ..logger import say
 from ..exact import pendulum_lmdp as ground_truth
 from ..gradients.infinite_horizon import theorem8_gradient
@@ -50,27 +51,25 @@ class CandidateActorCriticTrainer(Trainer):
 
     def __init__(self, cfg, run_dir):
         super().__init__(cfg, run_dir)
-        self.formulation = value(cfg.formulation.name)
-        self.gamma = float(cfg.formulation.gamma) if self.formulation == "ihd" else None
-        self.gbar = self.gamma if self.formulation == "ihd" else 1.0
+        self.formulation = f = Formulation.from_config(cfg.formulation)
         self.problem = PendulumLMDP.from_config(cfg.problem)
         a = cfg.algo
         self.scheme, self.M = value(a.candidate_scheme), int(a.candidates)
         self.num_trajectories = (int(a.num_trajectories) if a.num_trajectories is not None
-                                 else 256 if self.formulation == "fe" else 64)
+                                 else 256 if f.first_exit else 64)
         if self.num_trajectories < 1:
             raise ConfigError(f"algo.num_trajectories must be >= 1, got {a.num_trajectories}")
         self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
         if int(a.eval_candidates) < 2:                             # ... and the final evaluation's
             raise ConfigError(f"algo.eval_candidates must be >= 2, got {a.eval_candidates}")
-        if self.formulation == "fe" and bool(self.problem.is_terminal(self.problem.start)):
+        if f.first_exit and bool(self.problem.is_terminal(self.problem.start)):
             raise ConfigError("the start state (problem.alpha0, problem.omega0) is already in the first-exit "
                               "target (problem.terminal_angle, problem.terminal_speed): nothing to learn")
-        self.reference = ground_truth.reference(self.problem, self.formulation, self.gamma)
+        self.reference = ground_truth.reference(self.problem, f, f.gamma)
         torch.manual_seed(cfg.seed)                               # network initialisations
         self.policy = build_continuous_policy(cfg.policy, self.problem)
         self.params = list(self.policy.parameters())
-        self.critic = build_continuous_critic(cfg.critic, self.problem, self.formulation, self.gamma, cfg.seed)
+        self.critic = build_continuous_critic(cfg.critic, self.problem, f, cfg.seed)
         self.optimizer_name = value(a.optimizer)
         if self.optimizer_name not in ("natural", "adam"):
             raise ConfigError(f"algo.optimizer={self.optimizer_name} is not available on problem=pendulum_lmdp "
@@ -89,7 +88,7 @@ class CandidateActorCriticTrainer(Trainer):
         t0 = time.perf_counter()
         traj = sample_candidate_trajectories(
             self.problem, self.policy, self.num_trajectories, a.horizon, f, self.scheme, self.M,
-            generator(self.cfg.seed, "rollout", self.rank, iteration), burn_in=a.burn_in if f == "ih" else 0)
+            generator(self.cfg.seed, "rollout", self.rank, iteration), burn_in=f.burn_in(a.burn_in))
         rollout_s = time.perf_counter() - t0
         self.samples += traj.num_transitions
         self.env_steps += traj.num_transitions * self.M
@@ -97,9 +96,9 @@ class CandidateActorCriticTrainer(Trainer):
         reuse = self.last_step_kl <= float(self.cfg.critic.get("memory_max_kl", math.inf))
         info.update(self.critic.fit(self.critic_batch(traj), reuse=reuse))
 
-        succ, mu = traj.succ, traj.source_weights(f, self.gamma)
+        succ, mu = traj.succ, traj.source_weights(f)
         v_next = self.candidate_values(succ)
-        grads = theorem8_gradient(self.policy, succ, mu, v_next, self.gbar, self.params)
+        grads = theorem8_gradient(self.policy, succ, mu, v_next, f.gbar, self.params)
         distributed.all_reduce_mean(grads)
         info["grad_norm"] = math.sqrt(sum(float((g * g).sum()) for g in grads))
 
@@ -134,13 +133,13 @@ class CandidateActorCriticTrainer(Trainer):
         (same mean, less variance; MATH.md §6). First exit: the terminal value is 0."""
         L = traj.active.shape[1]
         stationary = (torch.arange(L) >= traj.burn_in).expand_as(traj.active)
-        term = traj.terminal_next & traj.active if self.formulation == "fe" else torch.zeros_like(traj.active)
+        term = self.formulation.exits(traj.terminal_next) & traj.active
         return CriticBatch(traj.states, traj.active, traj.cost, term, torch.zeros_like(traj.cost), stationary)
 
     def candidate_values(self, succ: Successors) -> torch.Tensor:
         """v(x') at every candidate, with the terminal value 0 on first-exit arrivals."""
         v = self.critic.values(succ.next)
-        if self.formulation == "fe":
+        if self.formulation.first_exit:
             v = torch.where(self.problem.is_terminal(succ.next), torch.zeros_like(v), v)
         return v
 
@@ -156,13 +155,13 @@ class CandidateActorCriticTrainer(Trainer):
 
     def batch_scalars(self, traj: CandidateTrajectories) -> dict[str, float]:
         """The rollouts' own estimate of J (truncated at the horizon), KL and cost per step."""
-        J, _ = batch_objective(traj, self.formulation, self.gamma)
+        J, _ = batch_objective(traj, self.formulation)
         act = traj.active
         out = {"objective": distributed.all_reduce_mean_scalar(J),
                "kl_per_step": distributed.all_reduce_mean_scalar(float(traj.kl[act].mean())),
                "state_cost_per_step": distributed.all_reduce_mean_scalar(float(traj.q[act].mean()))}
         out["relative_gap"] = (out["objective"] - self.optimum) / abs(self.optimum)
-        if self.formulation == "fe":
+        if self.formulation.first_exit:
             out["exit_fraction"] = distributed.all_reduce_mean_scalar(float(traj.exited.double().mean()))
         return out
 
@@ -170,7 +169,7 @@ class CandidateActorCriticTrainer(Trainer):
     def evaluate_objective(self, num: int, seed: int, progress: str | None = None) -> dict[str, float]:
         """Monte Carlo J of the final policy on MuJoCo (see :func:`monte_carlo_objective`)."""
         a = self.cfg.algo
-        return monte_carlo_objective(self.problem, self.policy, self.formulation, self.gamma, num,
+        return monte_carlo_objective(self.problem, self.policy, self.formulation, None, num,
                                      int(a.eval_candidates), int(a.eval_kl_nodes),
                                      generator(seed, "eval", self.rank), burn_in=int(a.eval_burn_in),
                                      scheme=value(a.eval_scheme), progress=progress)
@@ -186,7 +185,7 @@ class CandidateActorCriticTrainer(Trainer):
         return {"objective": mc["objective"], "objective_stderr": mc["stderr"],
                 "optimum_discretised": self.optimum,
                 "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
-                "env_steps": self.env_steps * self.world_size, "formulation": self.formulation,
+                "env_steps": self.env_steps * self.world_size, "formulation": self.formulation.name,
                 "problem": self.problem.name, "candidate_scheme": self.scheme, "candidates": self.M,
                 "reference_grid": self.reference.get("grid"),
                 "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
@@ -217,8 +216,8 @@ class CandidateActorCriticTrainer(Trainer):
         metrics = {"objective": mc["objective"], "objective_stderr": mc["stderr"],
                    "optimum_discretised": self.optimum,
                    "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
-                   "formulation": self.formulation, **{k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
-        grid = ground_truth.solve_on_grid(self.problem, self.formulation, self.gamma,
+                   "formulation": self.formulation.name, **{k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
+        grid = ground_truth.solve_on_grid(self.problem, self.formulation, None,
                                           *ground_truth.PLOT_GRID)
         show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
                                              self.formulation, value(self.cfg.algo.eval_scheme),
@@ -236,37 +235,28 @@ class CandidateActorCriticTrainer(Trainer):
         return metrics
 
     def plot_horizon(self) -> int:
-        return 200 if self.formulation == "fe" else 300
+        return 200 if self.formulation.first_exit else 300
 
 
 # ---------------------------------------------------------------------- helpers
-def per_run_costs(traj: CandidateTrajectories, formulation: str, gamma: float | None) -> torch.Tensor:
-    """Each rollout's realised objective: Σ γ^t c_t (IHD), Σ c_t (FE, terminal cost 0), or the
-    post-burn-in average cost (IH); c_t = q(x_t) + KL(x_t)."""
-    c = traj.cost
-    L = c.shape[1]
-    if formulation == "ihd":
-        return (c * gamma ** torch.arange(L, dtype=torch.float64)).sum(1)
-    if formulation == "fe":
-        return c.sum(1)
-    keep = torch.arange(L) >= traj.burn_in
-    return (c * keep).sum(1) / max(1, L - traj.burn_in)
-
-
-def batch_objective(traj: CandidateTrajectories, formulation: str, gamma: float | None) -> tuple[float, float]:
-    runs = per_run_costs(traj, formulation, gamma)
+def batch_objective(traj: CandidateTrajectories, formulation: Formulation | str,
+                    gamma: float | None = None) -> tuple[float, float]:
+    """The mean and standard error of the rollouts' realised objectives (terminal cost 0),
+    c_t = q(x_t) + KL(x_t) (:meth:`Formulation.per_run_cost`)."""
+    runs = Formulation.of(formulation, gamma).per_run_cost(traj.cost, traj.burn_in)
     return float(runs.mean()), float(runs.std() / math.sqrt(max(1, runs.numel())))
 
 
-def evaluation_horizon(formulation: str, gamma: float | None, burn_in: int) -> int:
+def evaluation_horizon(formulation: Formulation | str, gamma: float | None, burn_in: int) -> int:
     """IHD: until γ^t < 1e-3 (the truncated tail is below 0.1 % of J); FE: 2000 steps
     (exits are counted and reported); IH: burn-in plus 1000 steps."""
-    if formulation == "ihd":
-        return int(math.ceil(math.log(1e-3) / math.log(gamma)))
-    return 2000 if formulation == "fe" else burn_in + 1000
+    form = Formulation.of(formulation, gamma)
+    if form.discounted:
+        return form.horizon_for(1e-3)
+    return 2000 if form.first_exit else burn_in + 1000
 
 
-def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma: float | None, num: int,
+def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: Formulation | str, gamma: float | None, num: int,
                           candidates: int, kl_nodes: int, gen: torch.Generator, *,
                           burn_in: int = 200, scheme: str = "cells", progress: str | None = None) -> dict[str, float]:
     """J of the continuous tilted policy Π_θ ∝ P0 exp(−f_θ) on the real MuJoCo dynamics.
@@ -280,17 +270,18 @@ def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma
     by O(1/candidates)). Returns the estimate, its standard error over rollouts, and (FE) the
     exit fraction.
     """
-    horizon = evaluation_horizon(formulation, gamma, burn_in)
+    formulation = Formulation.of(formulation, gamma)
+    horizon = evaluation_horizon(formulation, None, burn_in)
     if scheme not in ("cells", "random"):
         raise ConfigError(f"algo.eval_scheme must be cells or random, got {scheme!r}")
     traj = sample_candidate_trajectories(problem, policy, num, horizon, formulation, scheme, candidates,
-                                         gen, burn_in=burn_in if formulation == "ih" else 0,
+                                         gen, burn_in=formulation.burn_in(burn_in),
                                          keep_candidates=False, kl_nodes=kl_nodes if scheme == "random" else None,
                                          progress=progress)
-    J, se = batch_objective(traj, formulation, gamma)
+    J, se = batch_objective(traj, formulation)
     out = {"objective": J, "stderr": se, "eval_rollouts": num, "eval_horizon": horizon,
            "eval_scheme": scheme, "eval_candidates": candidates,
            "eval_kl_nodes": kl_nodes if scheme == "random" else None}
-    if formulation == "fe":
+    if formulation.first_exit:
         out["exit_fraction"] = float(traj.exited.double().mean())
     return out
