@@ -53,15 +53,18 @@ def run_one(job: dict) -> dict:
     config.register()
     with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
         cfg = compose("train", overrides=["problem=pendulum", "progress=false", f"seed={job['seed']}",
-                                          *job["overrides"]])
+                                          *job["overrides"],
+                                          # PPO counts its iterations from algo.env_steps (as the job does)
+                                          *([] if job["name"] == "ppo" else [f"algo.iterations={job['iterations']}"])])
     trainer = build_trainer(cfg, os.path.join("/tmp", "figure1", job["name"], str(job["seed"])))
     costs, steps, walls = [trainer.noiseless_cost], [0], [0.0]
     t0 = time.perf_counter()
-    for it in range(job["iterations"]):
-        trainer.train_step(it)
+
+    def record(trainer, iteration, metrics):
         costs.append(trainer.noiseless_cost)
         steps.append(trainer.samples)
         walls.append(time.perf_counter() - t0)
+    trainer.fit(callbacks=record)
     return {**job, "costs": costs, "env_steps": steps, "wall_s": walls}
 
 

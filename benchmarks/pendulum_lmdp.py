@@ -54,16 +54,12 @@ def train(formulation: str, scheme: str, M: int, iterations: int, seed: int, ext
                                           *extra])
     trainer = build_trainer(cfg, tempfile.mkdtemp(prefix="pendulum_lmdp_bench_"))
     curve = []
-    step = trainer.train_step
     t0 = time.perf_counter()
 
-    def logged(it):
-        s = step(it)
-        curve.append({"iteration": it + 1, "objective": s["objective"], "kl_per_step": s["kl_per_step"],
+    def logged(trainer, iteration, s):
+        curve.append({"iteration": iteration, "objective": s["objective"], "kl_per_step": s["kl_per_step"],
                       "seconds": time.perf_counter() - t0})
-        return s
-    trainer.train_step = logged
-    m = trainer.fit()
+    m = trainer.fit(callbacks=logged)
     return {"formulation": formulation, "scheme": scheme, "M": M, "seed": seed, "iterations": m["iterations"],
             "objective": m["objective"], "objective_stderr": m["objective_stderr"],
             "optimum_discretised": m["optimum_discretised"], "relative_gap": m["relative_gap"],

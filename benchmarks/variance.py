@@ -85,12 +85,12 @@ def main() -> None:
     torch.set_num_threads(1)
     config.register()
     with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
-        cfg = compose("train", overrides=["problem=pendulum", "progress=false"])
+        cfg = compose("train", overrides=["problem=pendulum", "progress=false",
+                                          f"algo.iterations={args.train_iterations}"])
     trainer = build_trainer(cfg, "/tmp/variance-bench")
     sigma = float(cfg.problem.sigma)
     thetas = {"initial": trainer.theta.detach().clone()}
-    for it in range(args.train_iterations):
-        trainer.train_step(it)
+    trainer.fit()
     thetas[f"after {args.train_iterations} iterations"] = trainer.theta.detach().clone()
     weightings = {"loo baseline, causal": {"baseline": "loo", "causal": True},
                   "no baseline, whole-trajectory S": {"baseline": "none", "causal": False}}

@@ -178,14 +178,11 @@ def test_resume_is_named_configured_and_logged_as_the_run_it_continues(cli, tmp_
     cfg = compose(*overrides, "algo.iterations=8", "checkpoint_every=4", "progress=false")
     trainer = build_trainer(cfg, str(tmp_path / "old"))
     trainer.overrides = overrides + ["algo.iterations=8", "checkpoint_every=4"]
-    save = trainer.save
 
-    def save_and_keep_the_first():
-        save()
-        if trainer.iteration == 4:
+    def keep_the_first_checkpoint(trainer, iteration, metrics):
+        if iteration == 5:   # checkpoint.pt is still iteration 4's (the next is written at 8)
             os.replace(trainer.checkpoint_path, tmp_path / "old" / "at4.pt")
-    trainer.save = save_and_keep_the_first
-    trainer.fit()
+    trainer.fit(callbacks=keep_the_first_checkpoint)
     assert _scalar_steps(tmp_path / "old" / "tensorboard") == list(range(1, 9))
 
     # naming the checkpoint's own formulation again is allowed (another one is refused, above)

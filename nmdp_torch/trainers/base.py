@@ -13,6 +13,13 @@ interval and at the end, the NaN guard (stop with a clear message, keep the last
 checkpoint), early stopping, and ``metrics.json``. Randomness inside ``train_step`` must
 come from ``seeding.generator(cfg.seed, stream, rank, iteration)``, so that a resumed run
 repeats the uninterrupted one exactly.
+
+Code that wants to watch or cut short a run (a benchmark recording a learning curve, a test
+stopping at a condition) passes **callbacks** to ``fit(callbacks=[...])`` instead of
+rebuilding the loop: a :class:`Callback` (``on_train_start``, ``on_step_end``,
+``on_train_end``) or a plain function ``fn(trainer, iteration, metrics)`` used as its
+``on_step_end``. ``on_step_end`` returning True stops training after that iteration (the
+final checkpoint and ``metrics.json`` are still written).
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -29,6 +36,40 @@ from .. import distributed
 from ..checkpoint import save_checkpoint, write_json
 from ..errors import ConfigError, NonFiniteError
 from ..logger import RunLogger, say
+
+
+class Callback:
+    """Hooks into :meth:`Trainer.fit` (Stable-Baselines3 style); override the ones needed."""
+
+    def on_train_start(self, trainer: "Trainer") -> None:
+        """Before the first iteration of this ``fit`` (after a resume: the next one)."""
+
+    def on_step_end(self, trainer: "Trainer", iteration: int, metrics: dict[str, float]) -> bool | None:
+        """After iteration ``iteration`` (counted from 1; ``trainer.iteration`` equals it) has
+        passed the NaN guard and been logged; ``metrics`` are its logged scalars (including
+        ``samples`` and ``wall_time_s``). Return True to stop training here."""
+        return None
+
+    def on_train_end(self, trainer: "Trainer", metrics: dict[str, Any]) -> None:
+        """After the final checkpoint, with what ``metrics.json`` holds (not on an exception)."""
+
+
+class StepCallback(Callback):
+    """A function ``fn(trainer, iteration, metrics) -> bool | None`` as an ``on_step_end``."""
+
+    def __init__(self, fn: Callable[["Trainer", int, dict[str, float]], bool | None]):
+        self.fn = fn
+
+    def on_step_end(self, trainer, iteration, metrics):
+        return self.fn(trainer, iteration, metrics)
+
+
+def as_callbacks(callbacks: Sequence[Callback | Callable] | Callback | Callable | None) -> list[Callback]:
+    if callbacks is None:
+        return []
+    if isinstance(callbacks, Callback) or callable(callbacks):
+        callbacks = [callbacks]
+    return [c if isinstance(c, Callback) else StepCallback(c) for c in callbacks]
 
 
 class Trainer:
@@ -115,7 +156,10 @@ class Trainer:
     def _elapsed(self) -> float:
         return time.perf_counter() - self._t0 if hasattr(self, "_t0") else 0.0
 
-    def fit(self) -> dict[str, Any]:
+    def fit(self, callbacks: Sequence[Callback | Callable] | Callback | Callable | None = None) -> dict[str, Any]:
+        """Train to ``total_iterations`` (or an earlier stop); returns what ``metrics.json`` holds.
+        ``callbacks``: see the module docstring."""
+        callbacks = as_callbacks(callbacks)
         cfg = self.cfg
         total = self.total_iterations
         logger = RunLogger(self.run_dir, enabled=self.rank == 0, log_every=cfg.log_every,
@@ -125,6 +169,8 @@ class Trainer:
             logger.continue_from(os.path.dirname(os.path.abspath(self.resumed_from)))
         self._t0 = time.perf_counter()
         try:
+            for c in callbacks:
+                c.on_train_start(self)
             while self.iteration < total:
                 it = self.iteration
                 scalars = self.train_step(it)
@@ -136,6 +182,8 @@ class Trainer:
                            "wall_time_s": self.wall_time_s + self._elapsed()}
                 logger.log(scalars, self.iteration, total)
                 stop = self.should_stop(scalars)
+                for c in callbacks:   # every callback sees every step, whoever asks to stop
+                    stop = bool(c.on_step_end(self, self.iteration, scalars)) or stop
                 if self.iteration % max(1, cfg.checkpoint_every) == 0 and not stop:
                     self.save()
                 if stop:
@@ -147,6 +195,8 @@ class Trainer:
                        "wall_time_s": self.wall_time_s + self._elapsed(), "workers": self.world_size}
             if self.rank == 0:
                 write_json(os.path.join(self.run_dir, "metrics.json"), metrics)
+            for c in callbacks:
+                c.on_train_end(self, metrics)
             return metrics
         finally:
             logger.close()
