@@ -1,5 +1,3 @@
 defaults:
   - /schema/formulation@_here_: ihd
   - _self_
-
-gamma: 0.95

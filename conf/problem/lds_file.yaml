@@ -7,6 +7,3 @@ defaults:
   - override /algo: analytic
   - override /policy: gains
   - _self_
-
-problem:
-  path: ???
