@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Exact LMDP solvers from 10⁴ to 10⁷ states: the current solver beside the one before
-issue 10 (``benchmarks/legacy``), in one run.
+the self-checking rewrite (``benchmarks/legacy``, commit bcd1838), in one run.
 
     python benchmarks/tabular.py                       # 10⁴ … 10⁶ states, old solver up to 10⁵
     python benchmarks/tabular.py --sizes 1e4 1e5 1e6 1e7 --old-max 1e6

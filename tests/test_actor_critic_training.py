@@ -74,7 +74,7 @@ def _logged(tmp_path, tag):
 
 @pytest.mark.parametrize("seed", [1, 4])
 def test_default_run_never_logs_an_objective_below_the_optimum_or_walks_into_a_trap(tmp_path, seed):
-    """Issue 10: seed 1 of the default run once stepped into a nearly absorbing corner
+    """The trap of docs/MATH.md §2a: seed 1 of the default run once stepped into a nearly absorbing corner
     (J = 2.4e5, and −7.5e19 from the old evaluator). Every logged J is ≥ J*, and none
     above the starting policy's."""
     m = train(tmp_path, f"seed={seed}")

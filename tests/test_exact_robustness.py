@@ -24,7 +24,8 @@ from nmdp_torch.problems.tabular import make_problem
 
 # ---------------------------------------------------------------------- problem families
 def reproducer_fe(seed=105, n=10, q_range=(100, 300), terminals=1):
-    """Issue 10's first-exit reproducer family: a ring plus random edges, costs in the hundreds."""
+    """The first-exit family that once broke the evaluator (docs/MATH.md §2a): a ring plus
+    random edges, costs in the hundreds."""
     rng = np.random.default_rng(seed)
     A = np.eye(n) + np.roll(np.eye(n), 1, 1)
     A[np.repeat(np.arange(n), 3), rng.integers(0, n, 3 * n)] = 1
@@ -39,7 +40,8 @@ def reproducer_fe(seed=105, n=10, q_range=(100, 300), terminals=1):
 
 
 def reproducer_ih(seed=202, n=20, q_range=(3, 10), formulation="ih"):
-    """Issue 10's average-cost reproducer family: a ring with two local edges per state."""
+    """The average-cost family whose badly placed pin once broke the evaluator (docs/MATH.md
+    §2a, IH): a ring with two local edges per state."""
     rng = np.random.default_rng(seed)
     A = np.eye(n) + np.roll(np.eye(n), 1, 1)
     r = np.repeat(np.arange(n), 2)

@@ -68,7 +68,7 @@ def test_batched_step_takes_any_shape_and_matches_euler_step():
     assert a2.shape == (5, 4, 10)
     ra, rw = euler_step(a, w, u, 0.05)
     assert torch.allclose(a2, ra, atol=1e-12, rtol=0) and torch.allclose(w2, rw, atol=1e-12, rtol=0)
-    # broadcasting: one state, many torques (how issue 5 draws candidate next states)
+    # broadcasting: one state, many torques (how problem=pendulum_lmdp draws candidate next states)
     a3, _ = sim.step(torch.tensor(0.5), torch.tensor(1.0), torch.linspace(-3, 3, 7))
     assert a3.shape == (7,) and torch.all(torch.diff(a3) > 0)
 

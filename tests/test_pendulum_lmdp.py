@@ -1,4 +1,4 @@
-"""The pendulum as a continuous LMDP (issue 5): discretised ground truth, candidates,
+"""The pendulum as a continuous LMDP (docs/pendulum_lmdp.md): discretised ground truth, candidates,
 the shared Theorem 8 estimator on candidate sets, the candidate KL, and training."""
 
 from __future__ import annotations

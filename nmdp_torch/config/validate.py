@@ -83,7 +83,7 @@ RANGES: dict[str, Range] = {
     "algo.iterations": COUNT, "algo.lr": gt(0), "algo.num_trajectories": COUNT, "algo.horizon": COUNT,
     "algo.burn_in": ge(0), "algo.max_kl": gt(0), "algo.max_kl_final": gt(0), "algo.weight_decay": ge(0),
     "algo.grad_clip": gt(0), "algo.eval_every": COUNT, "algo.target_gap": ge(0),
-    "algo.min_escape": Range(0.0, 1.0, False, True), "algo.max_objective_ratio": gt(1),  # issue 10's guards
+    "algo.min_escape": Range(0.0, 1.0, False, True), "algo.max_objective_ratio": gt(1),  # the trap guards, docs/MATH.md §2a
     "algo.history_size": COUNT, "algo.max_eval": COUNT, "algo.tolerance_grad": ge(0),
     "algo.tolerance_change": ge(0), "algo.num_rollouts": ge(2), "algo.ls_rollouts": COUNT,
     "algo.ls_candidates": COUNT, "algo.ls_grow": ge(0), "algo.ls_factor": gt(1), "algo.initial_step": gt(0),

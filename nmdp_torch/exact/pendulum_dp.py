@@ -1,4 +1,4 @@
-"""Ground truth for the pendulum: the optimal noiseless cost J* (MATH.md §3, issue 3).
+"""Ground truth for the pendulum: the optimal noiseless cost J* (docs/MATH.md §3).
 
 Two stages:
 

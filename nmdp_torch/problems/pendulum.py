@@ -1,6 +1,6 @@
 """The MuJoCo pendulum swing-up (paper §5.1; MATH.md §3) and its batched rollout engine.
 
-The world (``problem=pendulum``; defaults of the issue, see docs/pendulum.md):
+The world (``problem=pendulum``; the benchmark defaults, see docs/pendulum.md):
 
 * state x = (α, ω): α = 0 hangs down, α = π is upright; dt = 0.05, MuJoCo's (semi-implicit)
   Euler integrator, so one step is exactly  ω' = ω + dt (−g sin α + u)/I,  α' = α + dt ω'
