@@ -42,7 +42,8 @@ TOLERANCE_CHANGE = 1e-10      # benchmark stopping rule: J changes < 1e-10 relat
 def make_trainer(*overrides: str):
     config.register()
     with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
-        cfg = compose(config_name="train", overrides=["progress=false", *overrides])
+        # one checkpoint at the end only: the gains of a large ring take a while to write
+        cfg = compose(config_name="train", overrides=["progress=false", "checkpoint_every=1000000", *overrides])
     return build_trainer(cfg, tempfile.mkdtemp(prefix="lds-bench-"))
 
 
@@ -57,22 +58,24 @@ def time_cost_and_grad(exact: ExactLDS, values: torch.Tensor, reps: int) -> floa
 
 
 def run_lbfgs(trainer, max_iterations: int, label: str) -> dict:
-    """Drive the analytic trainer one L-BFGS iteration at a time; record J per iteration."""
-    costs, t0 = [], time.perf_counter()
-    for it in range(max_iterations):
-        scalars = trainer.train_step(it)
+    """Train the analytic trainer (it stops once L-BFGS converges, or after ``max_iterations``);
+    record J per iteration and the time to the last one."""
+    costs, t0, last = [], time.perf_counter(), [0.0]
+
+    def record(trainer, iteration, scalars):
         costs.append(scalars["cost"])
-        if it % 50 == 0:
-            print(f"  [{label}] iteration {it + 1}: J = {scalars['cost']:.10g}, |g|max = {scalars['grad_max']:.2e}, "
-                  f"{time.perf_counter() - t0:.0f}s", file=sys.stderr, flush=True)
-        if trainer.converged:
-            break
+        last[0] = time.perf_counter() - t0
+        if (iteration - 1) % 50 == 0:
+            print(f"  [{label}] iteration {iteration}: J = {scalars['cost']:.10g}, |g|max = {scalars['grad_max']:.2e}, "
+                  f"{last[0]:.0f}s", file=sys.stderr, flush=True)
+        return iteration >= max_iterations
+    trainer.fit(callbacks=record)
     final = costs[-1]
     return {"iterations": len(costs), "converged": trainer.converged, "stop_reason": trainer.stop_reason,
             "function_evals": trainer.function_evals, "objective": final,
             "iterations_to_1e-4": first_within(costs, final, 1e-4),
             "iterations_to_1e-6": first_within(costs, final, 1e-6),
-            "wall_time_s": time.perf_counter() - t0, "costs": costs}
+            "wall_time_s": last[0], "costs": costs}
 
 
 def scale_table(sizes, horizon, max_iterations, dense_up_to, reps) -> list[dict]:
@@ -133,9 +136,12 @@ def sampled_table(sampled_iterations) -> dict:
     res = run_lbfgs(analytic, 500, "scalar analytic")
     optimum = res["objective"]
     sampled = make_trainer("problem=lds", "algo=nmdp_reinforce_lds", f"algo.iterations={sampled_iterations}")
-    costs, t0 = [], time.perf_counter()
-    for it in range(sampled_iterations):
-        costs.append(sampled.train_step(it)["cost"])
+    costs, t0, last = [], time.perf_counter(), [0.0]
+
+    def record(trainer, iteration, scalars):
+        costs.append(scalars["cost"])
+        last[0] = time.perf_counter() - t0
+    sampled.fit(callbacks=record)
     tail = costs[-20:]
     return {"optimum": optimum, "analytic_iterations": res["iterations"],
             "analytic_function_evals": res["function_evals"], "analytic_wall_time_s": res["wall_time_s"],
@@ -143,7 +149,7 @@ def sampled_table(sampled_iterations) -> dict:
             "analytic_iterations_to_1e-3": first_within(res["costs"], optimum, 1e-3),
             "sampled_iterations": sampled_iterations,
             "sampled_rollouts_per_iteration": int(sampled.cfg.algo.num_rollouts),
-            "sampled_wall_time_s": time.perf_counter() - t0,
+            "sampled_wall_time_s": last[0],
             "sampled_iterations_to_1e-2": first_within(costs, optimum, 1e-2),
             "sampled_iterations_to_1e-3": first_within(costs, optimum, 1e-3),
             "sampled_final_gap_mean_last20": (sum(tail) / len(tail) - optimum) / optimum}

@@ -8,7 +8,8 @@ and reported as one-line :class:`~nmdp_torch.errors.ConfigError`.
 
 To add an option to a group: write its dataclass in the group's module below, add it to
 that module's ``SCHEMAS``, and write ``conf/<group>/<name>.yaml`` with
-``defaults: [/schema/<group>@_here_: <name>, _self_]``.
+``defaults: [/schema/<group>@_here_: <name>, _self_]``. Defaults live in the dataclass only:
+the yaml sets just what differs from it (``tests/test_config_defaults.py`` checks).
 """
 
 from __future__ import annotations

@@ -137,9 +137,9 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     problem = PendulumLMDP()
     entries = []
-    for f in ("ihd", "fe", "ih"):
-        g = args.gamma if f == "ihd" else None
-        entries.append({"settings": _key(problem, f, g), **refine(problem, f, g)})
+    for name in ("ihd", "fe", "ih"):
+        f = Formulation(name, args.gamma)     # γ is kept for ihd only
+        entries.append({"settings": _key(problem, f, None), **refine(problem, f, None)})
     write_json(args.out, {"entries": entries})
     print(f"wrote {args.out}")
 
