@@ -19,7 +19,9 @@ stopping at a condition) passes **callbacks** to ``fit(callbacks=[...])`` instea
 rebuilding the loop: a :class:`Callback` (``on_train_start``, ``on_step_end``,
 ``on_train_end``) or a plain function ``fn(trainer, iteration, metrics)`` used as its
 ``on_step_end``. ``on_step_end`` returning True stops training after that iteration (the
-final checkpoint and ``metrics.json`` are still written).
+final checkpoint and ``metrics.json`` are still written). Under ``torchrun`` every rank runs
+its callbacks; one that stops must decide the same on every rank (read pooled metrics, or
+the iteration), or the ranks' collectives stop pairing up.
 """
 
 from __future__ import annotations
