@@ -38,6 +38,7 @@ class ActorCriticConfig:
     grad_clip: Optional[float] = None
     eval_every: int = 1            # iterations between exact evaluations (tabular)
     target_gap: Optional[float] = None  # stop early once the exact relative gap is below this
+    certificate_rollouts: int = 10000   # FE LMDP: rollouts of the final policy estimating J* (0: off)
 
 
 class LDSBackend(StrEnum):

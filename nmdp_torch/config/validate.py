@@ -94,6 +94,7 @@ RANGES: dict[str, Range] = {
     "algo.max_grad_norm": gt(0), "algo.candidates": COUNT, "algo.cg_iterations": COUNT,
     "algo.cg_damping": ge(0), "algo.fisher_sources": COUNT, "algo.eval_rollouts": ge(2),
     "algo.eval_candidates": ge(2), "algo.eval_kl_nodes": ge(2), "algo.eval_burn_in": ge(0),
+    "algo.certificate_rollouts": ge(0),
     # top level (train.yaml, evaluate.yaml)
     "seed": SEED, "checkpoint_every": COUNT, "log_every": COUNT, "num_threads": COUNT,
     "num_rollouts": ge(2),

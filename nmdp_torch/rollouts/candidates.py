@@ -30,6 +30,7 @@ class CandidateTrajectories(Trajectories):
     q: torch.Tensor | None = None               # (B, L) q(x_t)
     kl: torch.Tensor | None = None              # (B, L) KL(Π(·|x_t) ‖ P0(·|x_t)) from the candidates
     terminal_next: torch.Tensor | None = None   # (B, L) x_{t+1} ∈ 𝒯 (first exit)
+    log_ratio: torch.Tensor | None = None       # (B, L) log Π/P0 of the drawn candidate (MATH.md §10)
     succ: Successors | None = None
 
     @property
@@ -58,7 +59,7 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
     fe = formulation == "fe"
     x = problem.initial_states(num) if start is None else start.clone()
     live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
-    states, active, qs, kls, exits, nexts, bases = [x], [], [], [], [], [], []
+    states, active, qs, kls, exits, nexts, bases, ratios = [x], [], [], [], [], [], [], []
     with torch.no_grad():
         steps = range(horizon) if progress is None else show_progress(range(horizon), horizon, progress)
         for _ in steps:
@@ -69,7 +70,9 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
             kls.append(policy.kl(problem.candidates(x, "gauss_hermite", kl_nodes)) if kl_nodes
                        else succ.expect(torch.exp(log_pi), log_pi - succ.log_base))
             qs.append(problem.q(x))
-            nxt = problem.next_states(x, succ, succ.sample(log_pi, generator), scheme, M, generator)
+            pick = succ.sample(log_pi, generator)
+            ratios.append(log_pi[pick] - succ.log_base[pick])
+            nxt = problem.next_states(x, succ, pick, scheme, M, generator)
             if keep_candidates:
                 nexts.append(succ.next.reshape(num, M, 2))
                 bases.append(succ.log_base.reshape(num, M))
@@ -94,4 +97,4 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
                           source=torch.stack(states[:-1], 1)[mask])
     return CandidateTrajectories(torch.stack(states, 1), act, burn_in=burn_in,
                                  exited=~live if fe else None, q=stack(qs), kl=stack(kls),
-                                 terminal_next=stack(exits, torch.bool), succ=succ)
+                                 terminal_next=stack(exits, torch.bool), succ=succ, log_ratio=stack(ratios))

@@ -37,6 +37,7 @@ from ..gradients.natural import natural_direction
 from ..policies import build_tabular_policy
 from ..problems import TABULAR, build_tabular_problem
 from ..problems.successors import Successors
+from ..rollouts.certificate import tabular_optimum_estimate
 from ..rollouts.tabular import Trajectories, sample_trajectories
 from ..seeding import generator
 from .base import Trainer
@@ -310,11 +311,18 @@ class ActorCriticTrainer(Trainer):
 
     def final_metrics(self) -> dict[str, Any]:
         ev = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation, self.gamma)
-        return {"objective": ev.objective, "optimum": self.optimum.objective,
-                "relative_gap": self.relative_gap(ev.objective), "formulation": self.formulation,
-                "problem": self.problem.name, "num_states": self.problem.n,
-                "cost_type": self.problem.cost_type,
-                "optimum_attained_by_family": self.problem.cost_type == "lmdp"}
+        out = {"objective": ev.objective, "optimum": self.optimum.objective,
+               "relative_gap": self.relative_gap(ev.objective), "formulation": self.formulation,
+               "problem": self.problem.name, "num_states": self.problem.n,
+               "cost_type": self.problem.cost_type,
+               "optimum_attained_by_family": self.problem.cost_type == "lmdp"}
+        a = self.cfg.algo
+        if self.formulation == "fe" and self.problem.cost_type == "lmdp" and a.certificate_rollouts:
+            # Ĵ* from rollouts of the final policy, beside the exact J (MATH.md §10)
+            cert = tabular_optimum_estimate(self.problem, self.edge_log_probs(), a.certificate_rollouts,
+                                            max(a.horizon, 1000), generator(self.cfg.seed, "certificate"))
+            out.update(cert.metrics(objective=ev.objective))
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def parameters(self) -> list[torch.Tensor]:

@@ -38,6 +38,7 @@ from ..policies import build_continuous_policy
 from ..problems.pendulum_lmdp import PendulumLMDP
 from ..problems.successors import Successors
 from ..rollouts.candidates import CandidateTrajectories, sample_candidate_trajectories
+from ..rollouts.certificate import candidate_path_costs, optimum_estimate
 from ..seeding import generator
 from .actor_critic import mean_step_kl, trust_region_step
 from .base import Trainer
@@ -189,7 +190,8 @@ class CandidateActorCriticTrainer(Trainer):
                 "env_steps": self.env_steps * self.world_size, "formulation": self.formulation,
                 "problem": self.problem.name, "candidate_scheme": self.scheme, "candidates": self.M,
                 "reference_grid": self.reference.get("grid"),
-                "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
+                **mc.get("certificate", {}),     # FE: Ĵ* from the same rollouts (MATH.md §10)
+                "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr", "certificate")}}
 
     # ------------------------------------------------------------------ checkpoints
     def parameters(self) -> list[torch.Tensor]:
@@ -293,4 +295,6 @@ def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma
            "eval_kl_nodes": kl_nodes if scheme == "random" else None}
     if formulation == "fe":
         out["exit_fraction"] = float(traj.exited.double().mean())
+        out["certificate"] = optimum_estimate(candidate_path_costs(traj), traj.exited,
+                                              cost=per_run_costs(traj, formulation, gamma)).metrics()
     return out
