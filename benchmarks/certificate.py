@@ -13,7 +13,7 @@
 * ``pendulum``: the pendulum LMDP (first exit) with tilts f = λ v*_grid (v* of the Δω = 0.2
   discretisation, bilinearly interpolated), the passive dynamics, and (``--checkpoint``) a
   trained policy; Ĵ* ± se from the ``cells`` evaluation rollouts against the discretised
-  J* = 18.693 (Δω = 0.1).
+  J* = 18.693 (Δω = 0.1); the trained policy at 512, 2048 and 8192 rollouts.
 
 Prints tables and writes benchmarks/results/NAME.json.
 """
@@ -141,7 +141,7 @@ class ZeroTilt(torch.nn.Module):
 
 
 def pendulum_part(num: int, checkpoint: str | None, lambdas=(1.0, 0.9, 0.7, 0.5, 0.0),
-                  candidates: int = 128) -> list[dict]:
+                  candidates: int = 128, trained_rollouts=(512, 2048, 8192)) -> list[dict]:
     from nmdp_torch.exact import pendulum_lmdp as ground_truth
     from nmdp_torch.policies import TiltedPolicy
     from nmdp_torch.problems.pendulum_lmdp import PendulumLMDP
@@ -160,13 +160,13 @@ def pendulum_part(num: int, checkpoint: str | None, lambdas=(1.0, 0.9, 0.7, 0.5,
         ckpt = load_checkpoint(checkpoint)
         trainer = build_trainer(OmegaConf.create(ckpt["config"]), tempfile.mkdtemp())
         trainer.restore(ckpt)
-        policies.append((f"trained ({os.path.basename(os.path.dirname(checkpoint))}, it {trainer.iteration})",
-                         trainer.policy))
+        label = f"trained ({os.path.basename(os.path.dirname(checkpoint))}, it {trainer.iteration})"
+        policies += [(label, trainer.policy, n) for n in trained_rollouts]
     rows = []
-    for label, policy in policies:
+    for label, policy, n in [(l, p, max(64, num // 4) if l == "passive" else num) for l, p in policies[:len(lambdas)]] \
+            + policies[len(lambdas):]:
         t0 = time.perf_counter()
-        n = num if "passive" not in label else max(64, num // 4)
-        mc = monte_carlo_objective(problem, policy, "fe", None, n, candidates, 32, generator(0, "eval", label),
+        mc = monte_carlo_objective(problem, policy, "fe", None, n, candidates, 32, generator(0, "eval", label, n),
                                    scheme="cells")
         c = mc["certificate"]
         rows.append({"policy": label, "rollouts": n, "J_discretised": J_ref, "estimate": c["optimum_estimate"],

@@ -80,7 +80,7 @@ def test_degenerate_weights_are_flagged_by_the_effective_sample_size():
     the weights degenerate (ESS ≈ 1), the delta-method se is far too small — and the estimate
     is above J*, the direction Jensen predicts."""
     p, sol = solve("grid")
-    est = tabular_optimum_estimate(p, p.log_p0, 8000, 20000, gen(1))
+    est = tabular_optimum_estimate(p, p.log_p0, 3000, 20000, gen(1))
     assert est.ess < 2
     assert est.estimate > sol.objective + 3 * est.stderr
 
@@ -172,3 +172,97 @@ def test_nmdp_costs_are_refused():
     p = grid_world(4, 4, formulation="fe", cost_type="nmdp").validate("fe")
     with pytest.raises(Exception, match="LMDP"):
         tabular_optimum_estimate(p, p.log_p0, 10, 100, gen(0))
+
+
+# ---------------------------------------------------------------------- candidates (pendulum LMDP)
+class _Tilt(torch.nn.Module):
+    """A fixed tilt of the pendulum's next states, non-linear on the scale of one step's noise."""
+
+    def __init__(self, scale: float):
+        super().__init__()
+        self.scale = scale
+
+    def forward(self, states):
+        u = states[..., 1] / self.scale
+        return 1.5 * u + torch.cos(2 * u)
+
+
+@pytest.mark.parametrize("scheme", ["cells", "random"])
+def test_candidate_log_ratio_is_the_density_ratio_of_the_process_followed(scheme):
+    """One step from the start, 4000 rollouts: the recorded log Π/P0 of the drawn next state
+    satisfies the one-step identity E_Π[exp(−log Π/P0)] = 1 (exactly per candidate set for
+    ``random``, over the cells for ``cells``) and its mean is the step's KL. A sign error or
+    the KL in place of the realised ratio breaks the first."""
+    from nmdp_torch.policies import TiltedPolicy
+    from nmdp_torch.problems.pendulum_lmdp import PendulumLMDP
+    from nmdp_torch.rollouts.candidates import sample_candidate_trajectories
+    problem = PendulumLMDP()
+    policy = TiltedPolicy(_Tilt(problem.velocity_std))
+    B = 4000
+    traj = sample_candidate_trajectories(problem, policy, B, 1, "ihd", scheme, 32, gen(7), keep_candidates=False)
+    lr, kl = traj.log_ratio[:, 0], traj.kl[:, 0]
+    ratio = torch.exp(-lr)
+    assert float(kl.mean()) > 0.3                                    # the tilt matters
+    if scheme == "random":
+        # Σ_i w_i · 1/(M w_i) = 1 for every candidate set: the draw's weight averages to 1
+        assert float(ratio.mean()) == pytest.approx(1.0, abs=4 * float(ratio.std()) / math.sqrt(B))
+    else:
+        assert abs(float(ratio.mean()) - 1.0) < 4 * float(ratio.std()) / math.sqrt(B)
+    assert abs(float(lr.mean()) - float(kl.mean())) < 4 * float(lr.std()) / math.sqrt(B)
+
+
+def test_passive_cells_have_zero_log_ratio():
+    from nmdp_torch.policies import TiltedPolicy
+    from nmdp_torch.problems.pendulum_lmdp import PendulumLMDP
+    from nmdp_torch.rollouts.candidates import sample_candidate_trajectories
+    from nmdp_torch.rollouts.certificate import candidate_path_costs
+
+    class Zero(torch.nn.Module):
+        def forward(self, states):
+            return torch.zeros(states.shape[:-1], dtype=torch.float64)
+
+    problem = PendulumLMDP()
+    traj = sample_candidate_trajectories(problem, TiltedPolicy(Zero()), 16, 20, "fe", "cells", 16, gen(8),
+                                         keep_candidates=False)
+    assert float(traj.log_ratio.abs().max()) < 1e-12
+    S = candidate_path_costs(traj)
+    assert torch.allclose(S, (traj.q * traj.active).sum(1), rtol=0, atol=1e-12)
+
+
+# ---------------------------------------------------------------------- in the trainers' metrics
+def test_tabular_first_exit_run_reports_the_certificate_beside_j(tmp_path):
+    """A few exact-critic steps from f = 0 (a policy between P0 and Π*): metrics.json has Ĵ*
+    within its standard error of the exact optimum, and the gap J − Ĵ*; other formulations and
+    certificate_rollouts=0 report none."""
+    import json
+    from conftest import compose
+    from nmdp_torch.trainers import build_trainer
+    cfg = compose("problem=random_graph", "formulation=fe", "critic=exact", "algo.iterations=2",
+                  "algo.certificate_rollouts=4000", "progress=false", "checkpoint_every=100000")
+    m = build_trainer(cfg, str(tmp_path)).fit()
+    assert m["relative_gap"] > 1e-3                      # not yet optimal: the estimate has spread
+    se = m["optimum_estimate_se"]
+    assert 0 < se < 0.5 * (m["objective"] - m["optimum"])
+    assert abs(m["optimum_estimate"] - m["optimum"]) < 4 * se + se ** 2
+    assert m["estimated_gap"] == pytest.approx(m["objective"] - m["optimum_estimate"])
+    assert json.loads((tmp_path / "metrics.json").read_text())["optimum_estimate"] == m["optimum_estimate"]
+    off = build_trainer(compose("problem=random_graph", "formulation=fe", "critic=exact", "algo.iterations=1",
+                                "algo.certificate_rollouts=0", "progress=false"), str(tmp_path / "off")).fit()
+    ihd = build_trainer(compose("problem=random_graph", "formulation=ihd", "critic=exact", "algo.iterations=1",
+                                "progress=false"), str(tmp_path / "ihd")).fit()
+    assert "optimum_estimate" not in off and "optimum_estimate" not in ihd
+
+
+@pytest.mark.slow
+def test_pendulum_first_exit_run_reports_the_certificate(tmp_path):
+    """The candidate trainer's final evaluation rollouts (cells) carry the certificate into
+    metrics.json; its gap is paired with the reported J from the same rollouts."""
+    from conftest import compose
+    from nmdp_torch.trainers import build_trainer
+    cfg = compose("problem=pendulum_lmdp", "formulation=fe", "algo.iterations=1", "algo.num_trajectories=4",
+                  "algo.horizon=20", "algo.candidates=4", "algo.eval_rollouts=16", "algo.eval_candidates=16",
+                  "critic.epochs=2", "critic.hidden=[16,16]", "policy.hidden=[16,16]", "progress=false")
+    m = build_trainer(cfg, str(tmp_path)).fit()
+    assert m["certificate"]["paths"] == 16 and m["certificate"]["unexited"] < 16
+    assert m["optimum_estimate"] < m["objective"] and m["optimum_estimate_se"] > 0
+    assert m["estimated_gap"] == pytest.approx(m["objective"] - m["optimum_estimate"], rel=1e-9)

@@ -40,14 +40,17 @@ class OptimumEstimate:
     paths: int
     unexited: int          # paths cut at the horizon: weight 0 (biases Ĵ* upward)
     ess: float             # smallest per-start effective sample size (Σw)²/Σw²
+    bias: float            # second-order estimate of the upward bias, Σ μ0 se(x0)²/2
     starts: int
 
     def metrics(self, objective: float | None = None) -> dict[str, float]:
         """The metrics.json entries. ``objective``: an exact J(Π) (tabular), whose gap to Ĵ*
-        then has Ĵ*'s standard error; else the paired gap from the same paths."""
+        then has Ĵ*'s standard error; else the paired gap from the same paths. Where some start
+        had no exited path there is no estimate: the entries are None."""
         gap, gap_se = (self.gap, self.gap_stderr) if objective is None else (objective - self.estimate, self.stderr)
-        return {"optimum_estimate": self.estimate, "optimum_estimate_se": self.stderr,
-                "estimated_gap": gap, "estimated_gap_se": gap_se,
+        known = lambda x: x if math.isfinite(x) else None      # no path exited: no estimate (JSON null)
+        return {"optimum_estimate": known(self.estimate), "optimum_estimate_se": known(self.stderr),
+                "estimated_gap": known(gap), "estimated_gap_se": known(gap_se),
                 "certificate": {k: v for k, v in asdict(self).items()
                                 if k not in ("estimate", "stderr", "gap", "gap_stderr")}}
 
@@ -120,7 +123,8 @@ def optimum_estimate(S: torch.Tensor, exited: torch.Tensor | None = None, start:
         estimate=estimate, stderr=math.sqrt(float(weights ** 2 @ var_J)) if math.isfinite(estimate) else math.inf,
         objective=objective, objective_stderr=math.sqrt(float(weights ** 2 @ var_c)), gap=objective - estimate,
         gap_stderr=math.sqrt(float(weights ** 2 @ var_gap)) if math.isfinite(estimate) else math.inf,
-        paths=N, unexited=int((~exited).sum()), ess=float(ess.min()), starts=G)
+        paths=N, unexited=int((~exited).sum()), ess=float(ess.min()), starts=G,
+        bias=float(weights @ var_J) / 2 if math.isfinite(estimate) else math.inf)
 
 
 # ---------------------------------------------------------------------- tabular LMDPs
