@@ -251,6 +251,9 @@ def test_tabular_first_exit_run_reports_the_certificate_beside_j(tmp_path):
     ihd = build_trainer(compose("problem=random_graph", "formulation=ihd", "critic=exact", "algo.iterations=1",
                                 "progress=false"), str(tmp_path / "ihd")).fit()
     assert "optimum_estimate" not in off and "optimum_estimate" not in ihd
+    few = build_trainer(compose("problem=random_graph", "formulation=fe", "critic=exact", "algo.iterations=1",
+                                "algo.certificate_rollouts=100", "progress=false"), str(tmp_path / "few")).fit()
+    assert "optimum_estimate" not in few and few["certificate"].startswith("skipped: μ0 has 97 start states")
 
 
 @pytest.mark.slow

@@ -9,7 +9,8 @@ the optimum J* = Σ μ0 v*(x0) beside its own J(Π) = E_Π[S_Π]:
 * :func:`optimum_estimate` — per-path S (and start ids) → Ĵ*, its standard error, the
   paired gap; logsumexp-shifted float64 throughout;
 * :func:`tabular_path_costs` / :func:`tabular_optimum_estimate` — S from tabular rollouts,
-  one stratum of paths per start state of μ0;
+  one stratum of paths per start state of μ0 (:func:`tabular_certificate_metrics`: the
+  metrics.json entries);
 * :func:`candidate_path_costs` — S from candidate rollouts of a continuous LMDP, whose
   per-step log-ratio the rollout records (exact for the ``cells`` and ``random`` schemes,
   MATH.md §10).
@@ -77,6 +78,8 @@ def optimum_estimate(S: torch.Tensor, exited: torch.Tensor | None = None, start:
     if (start is None) != (mu0 is None):
         raise ValueError("optimum_estimate: give both start and mu0, or neither")
     if start is None:
+        if N < 2:
+            raise ValueError(f"optimum_estimate: at least 2 paths are needed for a standard error, got {N}")
         groups, weights = torch.zeros(N, dtype=torch.long), torch.ones(1, dtype=torch.float64)
     else:
         start = torch.as_tensor(start).reshape(-1)
@@ -104,13 +107,13 @@ def optimum_estimate(S: torch.Tensor, exited: torch.Tensor | None = None, start:
     J_g = m_fin - torch.log(wbar)                                   # +inf where nothing exited
     # delta method: influence of path b on −log w̄ is −(w_b − w̄)/w̄, on the gap c̄ + log w̄ it is
     # (c_b − c̄) + (w_b − w̄)/w̄; the variance of a mean is Var/n, with n − 1 in the variance
-    with torch.no_grad():
-        r = (w - wbar[groups]) / wbar[groups]
-        dc = cost - cbar[groups]
-        var_J = torch.zeros(G, dtype=torch.float64).index_add_(0, groups, r * r) / (n - 1) / n
-        var_gap = torch.zeros(G, dtype=torch.float64).index_add_(0, groups, (dc + r) ** 2) / (n - 1) / n
-        var_c = torch.zeros(G, dtype=torch.float64).index_add_(0, groups, dc * dc) / (n - 1) / n
-        sw2 = torch.zeros(G, dtype=torch.float64).index_add_(0, groups, w * w)
+    per_start = lambda x: torch.zeros(G, dtype=torch.float64).index_add_(0, groups, x)
+    r = (w - wbar[groups]) / wbar[groups]
+    dc = cost - cbar[groups]
+    var_J = per_start(r * r) / (n - 1) / n
+    var_gap = per_start((dc + r) ** 2) / (n - 1) / n
+    var_c = per_start(dc * dc) / (n - 1) / n
+    sw2 = per_start(w * w)
     ess = (wbar * n) ** 2 / sw2
     nothing = wbar == 0
     if bool(nothing.any()):
@@ -155,6 +158,17 @@ def tabular_optimum_estimate(problem: TabularProblem, log_pi: torch.Tensor, num:
     traj = sample_trajectories(problem, log_pi.detach(), start.numel(), horizon, "fe", generator, start=start)
     S = tabular_path_costs(problem, traj, log_pi.detach())
     return optimum_estimate(S, traj.exited, start, problem.mu0)
+
+
+def tabular_certificate_metrics(problem: TabularProblem, log_pi: torch.Tensor, objective: float, num: int,
+                                horizon: int, generator: torch.Generator | None = None) -> dict:
+    """The metrics.json entries of the certificate for a policy whose exact J is ``objective``;
+    skipped (with the reason) when ``num`` paths cannot give every start of μ0 at least 2."""
+    starts = int((problem.mu0 > 0).sum())
+    if num < 2 * starts:
+        return {"certificate": f"skipped: μ0 has {starts} start states, and algo.certificate_rollouts={num} "
+                               f"gives fewer than 2 paths each (set it to at least {2 * starts})"}
+    return tabular_optimum_estimate(problem, log_pi, num, horizon, generator).metrics(objective=objective)
 
 
 # ---------------------------------------------------------------------- continuous LMDPs

@@ -37,7 +37,7 @@ from ..gradients.natural import natural_direction
 from ..policies import build_tabular_policy
 from ..problems import TABULAR, build_tabular_problem
 from ..problems.successors import Successors
-from ..rollouts.certificate import tabular_optimum_estimate
+from ..rollouts.certificate import tabular_certificate_metrics
 from ..rollouts.tabular import Trajectories, sample_trajectories
 from ..seeding import generator
 from .base import Trainer
@@ -319,9 +319,9 @@ class ActorCriticTrainer(Trainer):
         a = self.cfg.algo
         if self.formulation == "fe" and self.problem.cost_type == "lmdp" and a.certificate_rollouts:
             # Ĵ* from rollouts of the final policy, beside the exact J (MATH.md §10)
-            cert = tabular_optimum_estimate(self.problem, self.edge_log_probs(), a.certificate_rollouts,
-                                            max(a.horizon, 1000), generator(self.cfg.seed, "certificate"))
-            out.update(cert.metrics(objective=ev.objective))
+            out.update(tabular_certificate_metrics(self.problem, self.edge_log_probs(), ev.objective,
+                                                   a.certificate_rollouts, max(a.horizon, 1000),
+                                                   generator(self.cfg.seed, "certificate")))
         return out
 
     # ------------------------------------------------------------------ checkpoints
