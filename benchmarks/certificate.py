@@ -14,6 +14,8 @@
   discretisation, bilinearly interpolated), the passive dynamics, and (``--checkpoint``) a
   trained policy; Ĵ* ± se from the ``cells`` evaluation rollouts against the discretised
   J* = 18.693 (Δω = 0.1); the trained policy at 512, 2048 and 8192 rollouts.
+* ``grid_check`` (needs ``--checkpoint``): the trained tilt on the Δω = 0.2 discretisation, a table
+  with exact J*, certified from 512 … 32 768 tabular rollouts (no candidates involved).
 
 Prints tables and writes benchmarks/results/NAME.json.
 """
@@ -178,10 +180,37 @@ def pendulum_part(num: int, checkpoint: str | None, lambdas=(1.0, 0.9, 0.7, 0.5,
     return rows
 
 
+def grid_check_part(checkpoint: str, Ns=(512, 2048, 8192, 32768)) -> list[dict]:
+    """The trained tilt f_θ on the Δω = 0.2 discretisation (a table with exact J*): its exact J
+    there and Ĵ* from N tabular rollouts, against Π*'s — the proposal's quality without candidates."""
+    from omegaconf import OmegaConf
+    from nmdp_torch.checkpoint import load_checkpoint
+    from nmdp_torch.exact import pendulum_lmdp as ground_truth
+    from nmdp_torch.trainers import build_trainer
+    ckpt = load_checkpoint(checkpoint)
+    trainer = build_trainer(OmegaConf.create(ckpt["config"]), tempfile.mkdtemp())
+    trainer.restore(ckpt)
+    grid = ground_truth.solve_on_grid(trainer.problem, "fe", None, 0.2)
+    tab, J_star = grid.problem, grid.solution.objective
+    with torch.no_grad():
+        f = trainer.policy.f(tab.extras["states"])
+    rows = []
+    for label, log_pi in (("trained", lmdp.tilted_log_pi(tab, f)), ("optimal", grid.solution.log_pi)):
+        J = evaluate_policy(tab, log_pi, "fe", None).objective
+        for N in (Ns if label == "trained" else Ns[:1]):
+            t0 = time.perf_counter()
+            est = tabular_optimum_estimate(tab, log_pi, N, 2000, generator(0, "grid_check", label, N))
+            rows.append({"policy": label, "N": N, "J_star_grid": J_star, "J_grid": J, "estimate": est.estimate,
+                         "se": est.stderr, "ess": est.ess, "unexited": est.unexited,
+                         "seconds": time.perf_counter() - t0})
+            print(show(rows[-1:]), flush=True)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--parts", nargs="+", default=["tabular", "bias", "pendulum"],
-                    choices=["tabular", "bias", "pendulum"])
+                    choices=["tabular", "bias", "pendulum", "grid_check"])
     ap.add_argument("--rollouts", type=int, default=10000, help="tabular part: paths per problem and policy")
     ap.add_argument("--reps", type=int, default=200, help="bias part: repetitions per N")
     ap.add_argument("--pendulum-rollouts", type=int, default=512)
@@ -196,7 +225,11 @@ def main() -> None:
         out["bias"] = bias_part(args.reps)
     if "pendulum" in args.parts:
         out["pendulum"] = pendulum_part(args.pendulum_rollouts, args.checkpoint)
-    for part in ("tabular", "bias", "pendulum"):
+    if "grid_check" in args.parts:
+        if not args.checkpoint:
+            sys.exit("--parts grid_check needs --checkpoint")
+        out["grid_check"] = grid_check_part(args.checkpoint)
+    for part in ("tabular", "bias", "pendulum", "grid_check"):
         if part in out:
             print(f"\n{part}\n" + show(out[part]))
     print("wrote", write_results(args.name, out))
