@@ -287,5 +287,5 @@ def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: Formulatio
     if formulation.first_exit:
         out["exit_fraction"] = float(traj.exited.double().mean())
         out["certificate"] = optimum_estimate(candidate_path_costs(traj), traj.exited,
-                                              cost=per_run_costs(traj, formulation, gamma)).metrics()
+                                              cost=formulation.per_run_cost(traj.cost, traj.burn_in)).metrics()
     return out
