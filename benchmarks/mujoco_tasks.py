@@ -40,6 +40,36 @@ VARIANTS = {
 TANH = ["nmdp_reinforce", "gauss_newton", "pi2_paper", "pi2_reference"]
 
 
+def job_path(cache: str, job: dict) -> str:
+    """One finished run's JSON in the cache folder, named by what defines it."""
+    import hashlib
+    import json
+    key = json.dumps({k: job[k] for k in ("task", "algo", "seed", "iterations", "extra")}, sort_keys=True)
+    digest = hashlib.sha1(key.encode()).hexdigest()[:10]
+    return os.path.join(cache, f"{job['task']}_{job['algo']}_s{job['seed']}_{digest}.json")
+
+
+def run_cached(job: dict) -> dict:
+    """run_one, or its result from job["cache"] when that run finished before (a grid on a
+    shared machine is built up over several invocations; each run is written as it ends)."""
+    import json
+    cache = job.get("cache")
+    if cache:
+        path = job_path(cache, job)
+        if os.path.exists(path):
+            with open(path) as f:
+                return json.load(f)
+    out = run_one(job)
+    if cache:
+        os.makedirs(cache, exist_ok=True)
+        with open(path + ".tmp", "w") as f:
+            json.dump(out, f, default=float)
+        os.replace(path + ".tmp", path)
+    print(f"done {job['task']} {job['algo']} seed {job['seed']}: {out['costs'][-1]:.4f} "
+          f"({out['wall_s']:.0f} s)", flush=True)
+    return out
+
+
 def run_one(job: dict) -> dict:
     import torch
     from hydra import compose, initialize_config_dir
@@ -61,6 +91,7 @@ def run_one(job: dict) -> dict:
         costs.append(trainer.noiseless_cost)
         steps.append(trainer.samples)
     ref = trainer.reference
+    job = {k: v for k, v in job.items() if k != "cache"}
     return {**job, "costs": costs, "env_steps": steps, "wall_s": time.perf_counter() - t0,
             "optimum": None if ref is None else float(ref["J_star"])}
 
@@ -153,6 +184,9 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--name", default=None)
+    ap.add_argument("--cache", default=os.path.join("/tmp", "mujoco_tasks_cache"),
+                    help="folder of finished runs, reused when the same run is asked for again ('' : none)")
+    ap.add_argument("--seed-list", type=int, nargs="+", default=None, help="these seeds instead of 0..seeds-1")
     args = ap.parse_args(argv)
     extra = list(args.extra)
     algos = args.algos
@@ -165,7 +199,7 @@ def main(argv=None):
     jobs = []
     for task in args.tasks:
         for algo in algos:
-            for seed in range(args.seeds):
+            for seed in (args.seed_list if args.seed_list is not None else range(args.seeds)):
                 e = list(extra)
                 if algo == "ppo":
                     e = [x for x in e if not x.startswith(("algo.num_rollouts", "algo.ls_rollouts"))]
@@ -174,13 +208,14 @@ def main(argv=None):
                               "algo.env_steps=160", "algo.epochs=1"]
                     elif args.ppo_steps:
                         e.append(f"algo.env_steps={args.ppo_steps}")
-                jobs.append({"task": task, "algo": algo, "seed": seed, "iterations": args.iterations, "extra": e})
+                jobs.append({"task": task, "algo": algo, "seed": seed, "iterations": args.iterations, "extra": e,
+                             "cache": args.cache if not args.quick else ""})
     t0 = time.perf_counter()
     if args.workers > 1:
         with get_context("spawn").Pool(args.workers) as pool:
-            runs = pool.map(run_one, jobs)
+            runs = pool.map(run_cached, jobs, chunksize=1)
     else:
-        runs = [run_one(j) for j in jobs]
+        runs = [run_cached(j) for j in jobs]
     rows = summarise(runs)
     vs = versus_ppo(runs)
     name = args.name or ("mujoco_tasks_tanh" if args.tanh else "mujoco_tasks") + ("_quick" if args.quick else "")

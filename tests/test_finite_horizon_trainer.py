@@ -252,3 +252,73 @@ def test_default_mujoco_task_reaches_its_target(tmp_path, task, target):
     (~2 min each). Seeds 1, 2: cart-pole 1.044, 1.006; acrobot 1.25, 1.51 (README)."""
     metrics = build_trainer(compose_task(task), str(tmp_path)).fit()
     assert metrics["noiseless_cost"] <= target * metrics["optimum"]
+
+
+# a user's point mass: one slide joint, one motor with ctrlrange ±1, the tanh actuator, noise
+# s.d. σ/√dt = 2.2 against u_max = 1 (a reach-and-stop cost; trajopt optimum ≈ 1.10, start 2.62)
+POINT_MASS = """<mujoco><option timestep="0.05"><flag contact="disable"/></option>
+<worldbody><body><joint name="x" type="slide" axis="1 0 0"/>
+<geom type="box" size=".1 .1 .1" mass="1" contype="0" conaffinity="0"/></body></worldbody>
+<actuator><motor joint="x" ctrlrange="-1 1"/></actuator></mujoco>"""
+
+
+def point_mass(tmp_path, *overrides):
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    (tmp_path / "mass.xml").write_text(POINT_MASS)
+    (tmp_path / "reach.py").write_text(
+        "def reach(q, v, u):\n    return (q[..., 0] - 1) ** 2 + 0.1 * v[..., 0] ** 2 + 0.3 * u[..., 0] ** 2\n")
+    return build_trainer(compose_task("mujoco", f"problem.model={tmp_path / 'mass.xml'}",
+                                      f"problem.cost={tmp_path / 'reach.py'}:reach", "problem.horizon=40",
+                                      "problem.sigma=0.5", "problem.actuator=tanh", "algo.num_rollouts=30",
+                                      *overrides), str(tmp_path))
+
+
+@pytest.mark.parametrize("overrides", [
+    ["algo=nmdp_reinforce"],
+    ["algo=gauss_newton"],
+    ["algo=pi2", "algo.form=paper"],
+    ["algo=pi2", "algo.form=reference"],
+    ["algo=pi2", "algo.form=reference", "algo.linesearch=none"],
+    ["algo=reinforce"],
+    ["algo=nmdp_reinforce", "algo.linesearch=noiseless"],
+])
+def test_trust_region_keeps_every_algorithm_learning_on_a_saturating_user_model(tmp_path, overrides):
+    """Every step stays within algo.max_kl, the squash slope stays near algo.min_slope or above
+    (the floor holds on each batch's states; a new batch may visit a state a little deeper), the
+    gradient never dies, and the noiseless cost falls by > 40 %. (Without the trust region
+    NMDP-REINFORCE, PI² paper and REINFORCE reach slope 0 and a gradient of exactly 0 by
+    iteration 2, see below.)"""
+    trainer = point_mass(tmp_path, *overrides)
+    a, start = trainer.cfg.algo, trainer.noiseless_cost
+    for i in range(12):
+        s = trainer.train_step(i)
+        assert s["step_kl"] <= a.max_kl * (1 + 1e-9) and s["min_slope"] >= 0.1 * a.min_slope, (i, s)
+        assert s["grad_norm"] > 1e-8 and math.isfinite(s["grad_norm"]), (i, s)
+    assert start > 2.5 and trainer.noiseless_cost < 0.6 * start
+
+
+def test_without_the_trust_region_a_long_first_step_kills_the_gradient(tmp_path):
+    """What the trust region prevents: two long line-search steps (‖Δθ‖ = 4, from the ladder's
+    longest candidates) drive the command into float64 saturation of the squash (slope 0); from
+    then on every estimate of ∂/∂θ is exactly 0 and θ never moves again."""
+    trainer = point_mass(tmp_path, "algo=nmdp_reinforce", "algo.max_kl=null", "algo.min_slope=null")
+    steps = [trainer.train_step(i) for i in range(4)]
+    assert steps[0]["step_size"] >= 2.0 and steps[1]["min_slope"] == 0.0
+    assert steps[-1]["grad_norm"] == 0.0 and steps[-1]["step_size"] == 0.0
+
+
+def test_trust_region_shortens_the_first_step(tmp_path):
+    """The same first iteration with the trust region: the accepted step is shorter and its KL
+    (the bound computed from the raw outputs) is at most max_kl; the bound is ≥ the exact KL of
+    the commands, ½ Σ (Δu_c)²/Σ."""
+    free = point_mass(tmp_path / "a", "algo.max_kl=null", "algo.min_slope=null")
+    bounded = point_mass(tmp_path / "b", "algo.max_kl=0.05")
+    s_free, theta0 = free.train_step(0), bounded.theta.detach().clone()
+    batch = bounded.collect(0)
+    s = bounded.train_step(0)
+    assert 0 < s["step_size"] < s_free["step_size"] and 0 < s["step_kl"] <= 0.05
+    k, T, _ = batch.applied.shape
+    x, t = batch.traj.state[:, :T], torch.arange(T).expand(k, T)
+    du = bounded.policy.command(x, t) - bounded.policy.command(x, t, theta=theta0.expand(k, -1))
+    exact = float((0.5 * du ** 2 / bounded.problem.noise_std ** 2).sum(-1).mean())
+    assert 0 < exact <= s["step_kl"] * (1 + 1e-12)

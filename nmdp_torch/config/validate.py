@@ -87,6 +87,7 @@ RANGES: dict[str, Range] = {
     "algo.history_size": COUNT, "algo.max_eval": COUNT, "algo.tolerance_grad": ge(0),
     "algo.tolerance_change": ge(0), "algo.num_rollouts": ge(2), "algo.ls_rollouts": COUNT,
     "algo.ls_candidates": COUNT, "algo.ls_grow": ge(0), "algo.ls_factor": gt(1), "algo.initial_step": gt(0),
+    "algo.min_slope": Range(0, 1, lo_open=True, hi_open=True),
     "algo.damping": gt(0), "algo.lam": gt(0), "algo.h": gt(0), "algo.policy_noise": gt(0),
     "algo.env_steps": COUNT, "algo.num_envs": COUNT, "algo.frames_per_batch": COUNT, "algo.epochs": COUNT,
     "algo.minibatch": COUNT, "algo.clip": gt(0), "algo.gamma": UNIT, "algo.gae_lambda": UNIT,

@@ -375,6 +375,14 @@ class MuJoCoNMDP:
         h = torch.where(bounded, (hi - lo) / 2, torch.ones_like(lo))
         return torch.where(bounded, c + h * torch.tanh(raw / h), raw)
 
+    def squash_slope(self, raw: torch.Tensor) -> torch.Tensor:
+        """∂squash/∂raw (..., m): 1 − tanh²(raw/h) in [0, 1] (1 where unbounded); where it underflows
+        to 0 (|raw| ≳ 19 h) the command no longer depends on θ."""
+        lo, hi = self.ctrl_low, self.ctrl_high
+        bounded = torch.isfinite(lo) & torch.isfinite(hi)
+        h = torch.where(bounded, (hi - lo) / 2, torch.ones_like(lo))
+        return torch.where(bounded, 1 - torch.tanh(raw / h) ** 2, torch.ones_like(raw))
+
     # ------------------------------------------------------------------ stepping
     def models(self, n: int) -> list:
         if n not in self._models:

@@ -103,6 +103,12 @@ class FiniteHorizonTrainer(Trainer):
             action_noise = self.problem.sample_noise(gen, k, std=self.policy_noise)
         traj = self.problem.rollout(self.policy.command_fn(), noise, action_noise=action_noise)
         applied = self.problem.recover(traj)
+        if self.problem.u_max is not None and not torch.isfinite(self.problem.unapply(applied)).all():
+            # tanh rounds to ±1 in float64 beyond |(u_c + ε)/u_max| ≈ 19: ε is lost, the density degenerate
+            ratio = float((self.problem.noise_std / self.problem.u_max).max())
+            raise ConfigError(f"problem.actuator=tanh: a sampled input saturates tanh to ±u_max in float64, so the "
+                              f"noise cannot be recovered from the states (σ/√dt = {ratio:.3g} × u_max); "
+                              "lower problem.sigma or raise problem.u_max")
         step_cost = self.problem.step_costs(traj.qpos, traj.qvel, applied)
         final = self.problem.final_costs(traj.qpos, traj.qvel)
         cost = step_cost.sum(1) + (0.0 if final is None else final)
@@ -189,9 +195,75 @@ class FiniteHorizonTrainer(Trainer):
         return -torch.autograd.grad(surrogate, rows)[0].sum(0), {}
 
     # ------------------------------------------------------------------ the step
-    def line_search(self, direction: torch.Tensor, iteration: int) -> tuple[float, int]:
-        """Try θ + η d/‖d‖ for ls_candidates step lengths η around the last accepted one, all
-        policies in one batched rollout, and keep the best if it beats the current θ.
+    def step_measures(self, batch: Batch, candidates: torch.Tensor,
+                      theta: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """For each candidate θ' (n, P), over the batch's visited (x_t, t): (a bound on the mean
+        KL(Π_θ(·|x_t) ‖ Π_θ'(·|x_t)), the least slope ∂u_c/∂r of the squash), both (n,); the
+        trust region of :meth:`line_search` (docs/MATH.md §3). θ: the current policy unless given.
+
+        The next state is a one-to-one function of the pre-actuator input u_c + ε (linear or tanh
+        actuator alike) and KL is invariant under such maps, so the transition KL is that of
+        N(u_c, Σ) and N(u_c', Σ), ½ Σ_i (u_c,i' − u_c,i)² / Σ_ii, with Σ = σ²/dt (+ σ_π² for
+        classical REINFORCE, whose own action noise adds to it). The command is the policy's
+        raw output r squashed into the command bounds by a 1-Lipschitz map, so |Δu_c| ≤ |Δr|
+        and ½ Σ_i (r_i' − r_i)² / Σ_ii (computed here) bounds the KL. Bounding r, not u_c, also
+        bounds how far one step can push r into saturation, where a step changes u_c by almost
+        nothing but ∂u_c/∂θ underflows to 0."""
+        k, T, _ = batch.applied.shape
+        state = batch.traj.state[:, :T].reshape(1, k * T, -1)
+        t = torch.arange(T).repeat(k).reshape(1, k * T) if self.policy.time_varying else None
+        var = self.problem.noise_std ** 2
+        if self.algo == "reinforce":
+            var = var + self.policy_noise ** 2
+        with torch.no_grad():
+            theta = self.theta.detach() if theta is None else theta
+            r0 = self.policy.raw(theta.unsqueeze(0), state, t)
+            kl, slope = [], []
+            for c in candidates.split(8):    # 8 policies × k·T states per call
+                M = c.shape[0]
+                r = self.policy.raw(c, state.expand(M, -1, -1), None if t is None else t.expand(M, -1))
+                kl.append((0.5 * (r - r0) ** 2 / var).sum(-1).mean(-1))
+                slope.append(self.problem.squash_slope(r).flatten(1).min(1).values)
+        return torch.cat(kl), torch.cat(slope)
+
+    def trust_region(self, batch: Batch, direction: torch.Tensor, etas: torch.Tensor) -> torch.Tensor:
+        """The step lengths η of ``etas`` (increasing) for which θ + η d/‖d‖ is within the trust
+        region; if none is, the first η/ls_factorʲ below the shortest that is (one candidate).
+
+        Within: (i) the KL bound of :meth:`step_measures` at most algo.max_kl (null: no bound);
+        (ii) no visited command pushed deeper into the squash's saturation than slope
+        algo.min_slope, or than the current policy already is. Without (i) a long first step
+        jumps into saturation; without (ii) short steps can still walk there one by one (the
+        expected cost of a saturated actuator under wide noise is flat); once the slope
+        underflows to 0 the gradient of every estimator is exactly 0 and θ stays there."""
+        a = self.cfg.algo
+        max_kl, min_slope = a.get("max_kl"), a.get("min_slope")
+        if max_kl is None and min_slope is None:
+            return etas
+        unit = direction / direction.norm()
+        theta = self.theta.detach()
+        current_slope = float(self.step_measures(batch, theta.unsqueeze(0))[1][0])
+        floor = 0.0 if min_slope is None else min(float(min_slope), current_slope)
+        cap = math.inf if max_kl is None else float(max_kl)
+
+        def ok(e: torch.Tensor) -> torch.Tensor:
+            kl, slope = self.step_measures(batch, theta + e.unsqueeze(1) * unit)
+            return (kl <= cap) & (slope >= floor)
+
+        feasible = ok(etas)
+        if bool(feasible.any()):
+            return etas[feasible]
+        eta = float(etas[0])
+        for _ in range(200):      # KL ~ η² and the slope → its current value as η → 0
+            eta /= float(a.ls_factor)
+            if bool(ok(torch.tensor([eta], dtype=torch.float64))[0]):
+                break
+        return torch.tensor([eta], dtype=torch.float64)
+
+    def line_search(self, direction: torch.Tensor, iteration: int, batch: Batch) -> tuple[float, int]:
+        """Try θ + η d/‖d‖ for ls_candidates step lengths η around the last accepted one (those
+        within the trust region algo.max_kl, :meth:`trust_region`), all policies in one batched
+        rollout, and keep the best if it beats the current θ.
 
         ``noiseless`` (the paper's protocol): the objective is the cost of one noiseless rollout.
         ``crn``: the mean cost of ls_rollouts noisy rollouts with common random numbers (the same
@@ -204,7 +276,8 @@ class FiniteHorizonTrainer(Trainer):
         if not math.isfinite(norm) or norm == 0.0:
             return 0.0, 0
         powers = torch.arange(n, dtype=torch.float64) - (n - 1 - int(a.ls_grow))
-        etas = self.step_size * float(a.ls_factor) ** powers
+        etas = self.trust_region(batch, direction, self.step_size * float(a.ls_factor) ** powers)
+        n = etas.numel()
         theta = self.theta.detach()
         candidates = theta + etas.unsqueeze(1) * (direction / norm)
         T = self.problem.horizon
@@ -229,7 +302,8 @@ class FiniteHorizonTrainer(Trainer):
             if value(a.linesearch) == "noiseless":
                 self.noiseless_cost = float(costs[best])
             return self.step_size, used
-        self.step_size /= float(a.ls_factor)   # nothing improved: search a notch shorter next time
+        # nothing improved: search a notch shorter next time (and inside the trust region)
+        self.step_size = min(self.step_size, float(etas[-1])) / float(a.ls_factor)
         return 0.0, used
 
     def line_search_noise(self, iteration: int) -> torch.Tensor:
@@ -245,21 +319,28 @@ class FiniteHorizonTrainer(Trainer):
         if not info.pop("pooled", False):     # a mean over rollouts: the mean of the ranks' means
             distributed.all_reduce_mean([direction])
         steps = batch.applied.shape[0] * batch.applied.shape[1]
+        theta_before = self.theta.detach().clone()
         if value(self.cfg.algo.linesearch) != "none":
-            step, used = self.line_search(direction, iteration)
+            step, used = self.line_search(direction, iteration, batch)
             steps += used
         else:
+            # θ ← θ + lr·d, shortened by ls_factor until it lies within the trust region
+            norm = float(direction.norm())
             step = float(self.cfg.algo.lr)
+            if math.isfinite(norm) and norm > 0:
+                step = float(self.trust_region(batch, direction, torch.tensor([step * norm], dtype=torch.float64))[0]) / norm
             with torch.no_grad():
                 self.theta.add_(step * direction)
         if value(self.cfg.algo.linesearch) != "noiseless":
             self.noiseless_cost = self.current_noiseless_cost()  # the figure of merit (not used to learn)
         self.samples += steps
         self.noisy_cost = distributed.all_reduce_mean_scalar(float(batch.cost.mean()))
+        # the step actually taken, as the trust region measures it (0 and the current slope if none)
+        kl, slope = self.step_measures(batch, self.theta.detach().unsqueeze(0), theta=theta_before)
         elapsed = time.perf_counter() - t0
         return {"noiseless_cost": self.noiseless_cost, "noisy_cost": self.noisy_cost,
-                "grad_norm": float(direction.norm()), "step_size": step,
-                "steps_per_s": steps / max(elapsed, 1e-9), **info}
+                "grad_norm": float(direction.norm()), "step_size": step, "step_kl": float(kl[0]),
+                "min_slope": float(slope[0]), "steps_per_s": steps / max(elapsed, 1e-9), **info}
 
     # ------------------------------------------------------------------ bookkeeping
     def final_metrics(self) -> dict[str, Any]:
