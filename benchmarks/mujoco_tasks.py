@@ -186,6 +186,8 @@ def main(argv=None):
     ap.add_argument("--name", default=None)
     ap.add_argument("--cache", default=os.path.join("/tmp", "mujoco_tasks_cache"),
                     help="folder of finished runs, reused when the same run is asked for again ('' : none)")
+    ap.add_argument("--cached-only", action="store_true",
+                    help="report only the runs already in --cache; list the missing cells")
     ap.add_argument("--seed-list", type=int, nargs="+", default=None, help="these seeds instead of 0..seeds-1")
     args = ap.parse_args(argv)
     extra = list(args.extra)
@@ -211,7 +213,13 @@ def main(argv=None):
                 jobs.append({"task": task, "algo": algo, "seed": seed, "iterations": args.iterations, "extra": e,
                              "cache": args.cache if not args.quick else ""})
     t0 = time.perf_counter()
-    if args.workers > 1:
+    missing = []
+    if args.cached_only:
+        missing = [f"{j['task']}/{j['algo']}/seed {j['seed']}" for j in jobs if not os.path.exists(job_path(args.cache, j))]
+        jobs = [j for j in jobs if os.path.exists(job_path(args.cache, j))]
+        if missing:
+            print("missing (not run):", ", ".join(missing))
+    if args.workers > 1 and not args.cached_only:
         with get_context("spawn").Pool(args.workers) as pool:
             runs = pool.map(run_cached, jobs, chunksize=1)
     else:
@@ -224,7 +232,7 @@ def main(argv=None):
     print(table(rows, cols))
     if vs:
         print(table(vs, ["task", "seed", "env_steps", "ppo", "best_ours", "best_algo"]))
-    path = write_results(name, {"args": vars(args), "rows": rows, "versus_ppo": vs, "runs": runs,
+    path = write_results(name, {"args": vars(args), "rows": rows, "versus_ppo": vs, "missing": missing, "runs": runs,
                                 "wall_s": time.perf_counter() - t0})
     png = path[:-5] + ".png"
     plot(runs, png)

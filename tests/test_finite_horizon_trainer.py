@@ -64,9 +64,12 @@ def test_every_algorithm_takes_finite_steps(tmp_path, overrides):
         assert {"noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s"} <= set(s)
     assert torch.isfinite(trainer.theta).all()
     a = cfg.algo
-    per_iter = 8 * 30 + {"noiseless": a.ls_candidates * 30, "crn": (a.ls_candidates + 1) * a.ls_rollouts * 30,
-                         "none": 0}[config.value(a.linesearch)]
-    assert trainer.samples == 2 * per_iter
+    # every line-search candidate inside the trust region is rolled out (at least one, at most all)
+    per_iter = lambda n: 8 * 30 + {"noiseless": n * 30, "crn": (n + 1) * a.ls_rollouts * 30,
+                                   "none": 0}[config.value(a.linesearch)]
+    tried = [s["ls_tried"] for s in scalars]
+    assert all((1 <= n <= a.ls_candidates) == (config.value(a.linesearch) != "none") for n in tried)
+    assert trainer.samples == sum(per_iter(n) for n in tried)
     moved = not torch.equal(trainer.theta.detach(), theta0)
     assert moved or all(s["step_size"] == 0 for s in scalars)
     # the logged noiseless cost is the current policy's

@@ -1,6 +1,6 @@
 """Exact expected costs of linear feedback on an LDS, and the finite-horizon Riccati solution.
 
-``../shared/MATH.md`` §8: with u_t = K_t x_t the closed loop is x_{t+1} = F_t x_t + B ε_t,
+docs/MATH.md §8: with u_t = K_t x_t the closed loop is x_{t+1} = F_t x_t + B ε_t,
 F_t = A + B K_t, so x_t ~ N(m_t, S_t) with
 
     m_{t+1} = F_t m_t,        S_{t+1} = F_t S_t F_tᵀ + B Σ Bᵀ,

@@ -15,6 +15,8 @@ One loop (paper §5.1's protocol), one method per algorithm for the update *dire
        rollout (one policy per rollout); keep the best if it beats the current noiseless cost
        (``linesearch=crn``: the mean cost of a few noisy rollouts with common random numbers
        instead; ``linesearch=none``: θ ← θ + lr d)
+    -> only steps inside the trust region are tried (algo.max_kl, algo.min_slope: the transition
+       KL along the sampled states, and no command pushed into dead saturation; docs/MATH.md §3)
 
 ``algo=nmdp_reinforce|gauss_newton|pi2|reinforce`` all run here; ``algo=ppo`` is
 :mod:`nmdp_torch.trainers.ppo`.
@@ -277,7 +279,7 @@ class FiniteHorizonTrainer(Trainer):
             return 0.0, 0
         powers = torch.arange(n, dtype=torch.float64) - (n - 1 - int(a.ls_grow))
         etas = self.trust_region(batch, direction, self.step_size * float(a.ls_factor) ** powers)
-        n = etas.numel()
+        n = self.ls_tried = etas.numel()
         theta = self.theta.detach()
         candidates = theta + etas.unsqueeze(1) * (direction / norm)
         T = self.problem.horizon
@@ -320,6 +322,7 @@ class FiniteHorizonTrainer(Trainer):
             distributed.all_reduce_mean([direction])
         steps = batch.applied.shape[0] * batch.applied.shape[1]
         theta_before = self.theta.detach().clone()
+        self.ls_tried = 0
         if value(self.cfg.algo.linesearch) != "none":
             step, used = self.line_search(direction, iteration, batch)
             steps += used
@@ -340,7 +343,7 @@ class FiniteHorizonTrainer(Trainer):
         elapsed = time.perf_counter() - t0
         return {"noiseless_cost": self.noiseless_cost, "noisy_cost": self.noisy_cost,
                 "grad_norm": float(direction.norm()), "step_size": step, "step_kl": float(kl[0]),
-                "min_slope": float(slope[0]), "steps_per_s": steps / max(elapsed, 1e-9), **info}
+                "min_slope": float(slope[0]), "ls_tried": self.ls_tried, "steps_per_s": steps / max(elapsed, 1e-9), **info}
 
     # ------------------------------------------------------------------ bookkeeping
     def final_metrics(self) -> dict[str, Any]:
