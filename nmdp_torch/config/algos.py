@@ -109,12 +109,12 @@ class FiniteHorizonAlgoConfig:
     ls_grow: int = 3               # of them, how many are longer than the last accepted step
     ls_factor: float = 2.0         # ratio between consecutive step lengths
     initial_step: float = 1.0      # first line-search step length ‖Δθ‖
-    max_kl: Optional[float] = 0.5  # trust region: steps (line search or fixed) keep the mean
-                                   # KL(Π_old‖Π_new) per visited state at most this (0.5: the
-                                   # commands move by one noise s.d. rms); null: no bound
-    min_slope: Optional[float] = 1e-3  # ... and push no visited command deeper into the squash's
+    max_kl: Optional[float] = 2.0  # trust region: steps (line search or fixed) keep the mean
+                                   # KL(Π_old‖Π_new) per visited state at most this (2: the
+                                   # commands move by two noise s.d. rms); null: no bound
+    min_slope: Optional[float] = 1e-6  # ... and push no visited command deeper into the squash's
                                    # saturation than this slope ∂u_c/∂raw (unless already there;
-                                   # 1e-3: within 0.05 % of the bound); null: no bound
+                                   # 1e-6: within 5e-7 of the bound, float64 underflows at ~1e-16)
     lr: float = 0.01               # linesearch=false: θ ← θ + lr · direction
     baseline: Baseline = Baseline.loo
     causal: bool = True            # score at t times the cost from t on
