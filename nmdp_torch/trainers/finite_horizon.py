@@ -226,7 +226,12 @@ class FiniteHorizonTrainer(Trainer):
                 r = self.policy.raw(c, state.expand(M, -1, -1), None if t is None else t.expand(M, -1))
                 kl.append((0.5 * (r - r0) ** 2 / var).sum(-1).mean(-1))
                 slope.append(self.problem.squash_slope(r).flatten(1).min(1).values)
-        return torch.cat(kl), torch.cat(slope)
+        kl, neg_slope = torch.cat(kl), -torch.cat(slope)
+        # under torchrun: the pooled batch's mean KL and least slope, so every rank keeps the same
+        # candidates (the CRN line search pools its costs candidate by candidate)
+        distributed.all_reduce_mean([kl])
+        distributed.all_reduce_max([neg_slope])
+        return kl, -neg_slope
 
     def trust_region(self, batch: Batch, direction: torch.Tensor, etas: torch.Tensor) -> torch.Tensor:
         """The step lengths η of ``etas`` (increasing) for which θ + η d/‖d‖ is within the trust
