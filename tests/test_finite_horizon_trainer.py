@@ -326,6 +326,7 @@ def test_trust_region_shortens_the_first_step(tmp_path):
     assert 0 < s["step_size"] < s_free["step_size"] and 0 < s["step_kl"] <= 0.05
     k, T, _ = batch.applied.shape
     x, t = batch.traj.state[:, :T], torch.arange(T).expand(k, T)
-    du = bounded.policy.command(x, t) - bounded.policy.command(x, t, theta=theta0.expand(k, -1))
+    with torch.no_grad():
+        du = bounded.policy.command(x, t) - bounded.policy.command(x, t, theta=theta0.expand(k, -1))
     exact = float((0.5 * du ** 2 / bounded.problem.noise_std ** 2).sum(-1).mean())
     assert 0 < exact <= s["step_kl"] * (1 + 1e-12)
