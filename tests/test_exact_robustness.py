@@ -266,7 +266,7 @@ def test_ordered_sweeps_match_the_reference(family):
         else:
             p, form, gamma = reproducer_ih(4000 + seed, n=16, q_range=(1, 300), formulation="ihd"), "ihd", 0.99
         sol = assert_matches_reference(p, form, gamma, method="sweep")
-        assert sol.method == "sweep", sol.method   # verified by itself, no fallback needed
+        assert sol.method.startswith("sweep"), sol.method   # verified by itself, no fallback needed
 
 
 def test_sweeps_agree_with_the_direct_solver_on_a_four_room_grid():
@@ -274,6 +274,6 @@ def test_sweeps_agree_with_the_direct_solver_on_a_four_room_grid():
     for form in ("fe", "ihd", "ih"):
         p = grid_world(40, 40, layout="rooms", formulation=form).validate(form, 0.99)
         a, b = lmdp.solve(p, form, 0.99, method="sweep"), lmdp.solve(p, form, 0.99, method="direct")
-        assert a.method == "sweep"
+        assert a.method.startswith("sweep"), a.method
         assert a.objective == pytest.approx(b.objective, rel=1e-10)
         assert torch.allclose(a.v - a.v.mean(), b.v - b.v.mean(), atol=1e-8 * float(b.v.abs().max()))

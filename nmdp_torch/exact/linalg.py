@@ -39,6 +39,35 @@ class SingularSystemError(RuntimeError):
     """The LU met a zero pivot: the M-matrix is singular to working precision."""
 
 
+PROBE_CHECK_EVERY = 25     # the Krylov probe looks at its residual this often ...
+PROBE_MIN_GAIN = 1e-2      # ... and gives up unless each look finds it 100× smaller than the last
+PROBE_NEAR_DONE = 1e-10    # (relative max-norm residual) or it is this close already
+
+
+class _ProbeStalled(Exception):
+    pass
+
+
+def _probe_monitor(A, b):
+    """BiCGSTAB callback that ends a probe which is not converging: on a 2-D grid's long
+    random-walk systems the unpreconditioned run gains next to nothing in 150 iterations
+    (measured: 80 s wasted per solve at 10⁶ states before AMG took over), where expanders
+    and discounted systems gain orders of magnitude every 25."""
+    bn = max(float(np.abs(b).max()), 1e-300)
+    state = {"it": 0, "last": 1.0}
+
+    def callback(x):
+        state["it"] += 1
+        if state["it"] % PROBE_CHECK_EVERY:
+            return
+        r = float(np.abs(b - A @ x).max()) / bn
+        # near rounding there is nothing left to gain: only a run still far from it is ended
+        if r > PROBE_NEAR_DONE and not r <= PROBE_MIN_GAIN * state["last"]:
+            raise _ProbeStalled
+        state["last"] = r
+    return callback
+
+
 class SparseSystem:
     def __init__(self, A: sp.spmatrix, method: str = "auto"):
         self.A = sp.csr_matrix(A)
@@ -142,8 +171,8 @@ class SparseSystem:
             class _Plain:
                 @staticmethod
                 def solve(b, x0=None, tol=1e-14, maxiter=200, accel="bicgstab"):
-                    solver = spl.bicgstab if accel == "bicgstab" else spl.gmres
-                    return solver(A, b, x0=x0, rtol=tol, atol=0.0, maxiter=KRYLOV_MAXITER)[0]
+                    return spl.bicgstab(A, b, x0=x0, rtol=tol, atol=0.0, maxiter=KRYLOV_MAXITER,
+                                        callback=_probe_monitor(A, b))[0]
             ml = _Plain()
         else:
             ml = self._hierarchy(transpose)
@@ -159,6 +188,8 @@ class SparseSystem:
             try:
                 with np.errstate(all="ignore"):
                     x = ml.solve(b, x0=x, tol=1e-14, maxiter=200, accel=accel)
+            except _ProbeStalled:
+                return None
             except (ValueError, ArithmeticError, np.linalg.LinAlgError):
                 x = None
                 continue

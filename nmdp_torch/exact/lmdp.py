@@ -145,7 +145,7 @@ def _sweep(problem, formulation, gamma, tol) -> "Solution":
     targets = problem.terminal.numpy() if formulation == "fe" else (problem.q == problem.q.min()).numpy()
     path = _path_value(problem, targets).numpy()
     v0 = problem.q.numpy() if formulation == "ihd" else path
-    v, rho, sweeps = sweep_solve(problem, formulation, gamma, v0, tol=tol, rank=path)
+    v, rho, sweeps, newton_steps = sweep_solve(problem, formulation, gamma, v0, tol=tol, rank=path)
     vt = torch.from_numpy(v)
     res = bellman_residual(problem, vt, formulation, gamma, rho if formulation == "ih" else None).abs().max().item() \
         if np.all(np.isfinite(v)) else math.inf
@@ -158,7 +158,8 @@ def _sweep(problem, formulation, gamma, tol) -> "Solution":
     else:
         objective = float(problem.mu0 @ vt)
     return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=res, iterations=sweeps,
-                    method="sweep", rho=objective if formulation == "ih" else None)
+                    method=f"sweep+newton({newton_steps})" if newton_steps else "sweep",
+                    rho=objective if formulation == "ih" else None)
 
 
 ACCEPT = 1e-9                 # verified: max|Bellman residual| ≤ ACCEPT · max(1, max|v|)
