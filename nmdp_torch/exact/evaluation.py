@@ -280,13 +280,19 @@ class _ExitSystem:
                                  "its value is undefined")
         bk = b[self.keep] / self.Dk
         xk = self._solve(bk, transpose=False, x0=None if x0 is None else x0[self.keep])
-        good = ~self.bad
-        if self._gth is None and np.all(b >= 0) and not np.all(xk[good] >= bk[good] * (1 - 1e-9)):
+        while self._gth is None and np.all(b >= 0) and not np.all(xk[~self.bad] >= bk[~self.bad] * (1 - 1e-9)):
             # non-negative data forces x ≥ b̂ (x = b̂ + P̂x, x ≥ 0): a violation is a wrong solve
-            if self.keep.size > GTH_MAX_N:
+            if self.keep.size <= GTH_MAX_N:
+                self._use_fallback(None)
+                xk = gth_solve(*self._gth, bk)
+            elif self.sparse.last_backend != "direct":
+                # an iterative answer with a small backward error can still be far off on a
+                # nearly singular system: start again with the LU (whose trust checks follow)
+                self.sparse = SparseSystem(self.A, method="direct")
+                self._trusted, self.bad[:], self.method = None, False, "sparse"
+                xk = self._solve(bk, transpose=False)
+            else:
                 raise NumericalError("a policy-evaluation solve returned values below their one-step cost")
-            self._use_fallback(None)
-            xk = gth_solve(*self._gth, bk)
         x = np.full(self.m, np.inf)
         x[self.keep] = np.where(self.bad, np.inf, xk)
         return x

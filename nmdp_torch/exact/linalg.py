@@ -87,6 +87,7 @@ class SparseSystem:
         self._absA = None
         self._krylov_failed = False
         self.backward_error = 0.0
+        self.last_backend: str | None = None   # the backend whose answer the last solve returned
 
     # ------------------------------------------------------------------ backends
     def _factor(self):
@@ -143,9 +144,11 @@ class SparseSystem:
                 continue   # it did not converge on this matrix before: do not pay for it again
             x = self._solve_iterative(b, transpose, x0, backend)
             if x is not None:
+                self.last_backend = backend
                 return x
             if backend == "krylov":
                 self._krylov_failed = True
+        self.last_backend = "direct"
         return self._solve_direct(b, transpose)
 
     def _solve_direct(self, b: np.ndarray, transpose: bool) -> np.ndarray:

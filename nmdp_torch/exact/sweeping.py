@@ -91,7 +91,7 @@ def sweep_solve(problem, formulation: str, gamma: float | None, v0: np.ndarray, 
     accelerated for IHD. Returns (v, ρ, sweeps, Newton steps); stops when a double sweep changes no value
     by more than ``tol`` × max(1, max|v|). IH hands over to Newton steps
     (:class:`_AverageCostNewton`) after at most ``newton_after`` double sweeps (default
-    ``NEWTON_AFTER``; 0: never)."""
+    ``NEWTON_AFTER``; 0: from v0 itself)."""
     g = float(gamma) if formulation == "ihd" else 1.0
     perm, inv, indptr, indices, log_p0 = _renumbered(problem, np.asarray(v0 if rank is None else rank))
     q = problem.q.numpy()[perm]
@@ -130,7 +130,7 @@ def sweep_solve(problem, formulation: str, gamma: float | None, v0: np.ndarray, 
     memory, dF, dG = (5 if formulation == "ihd" else 0), [], []
     sweeps, g_prev, f_prev, best = max_sweeps, None, None, math.inf
     newton_after = NEWTON_AFTER if newton_after is None else newton_after
-    newton = _AverageCostNewton(indptr, indices, log_p0, q, ref) if ref >= 0 and newton_after else None
+    newton = _AverageCostNewton(indptr, indices, log_p0, q, ref) if ref >= 0 else None
     newton_steps = 0
     for it in range(1, max_sweeps // 2 + 1):
         if newton is not None and (it > newton_after or best <= NEWTON_SWITCH * max(1.0, float(np.abs(v).max()))):
@@ -185,14 +185,21 @@ class _AverageCostNewton:
     by the escape rate D = Σ_{x'≠x} Π(x'|x)), δv = a − δρ τ with (I − P̂) a = −B/D and
     (I − P̂) τ = 1/D (τ: expected time to reach ref), and ref's own row gives δρ. The solves
     are inexact (relative residual ``LINEAR_RTOL``): unpreconditioned BiCGSTAB where it
-    converges (expanders), else BiCGSTAB preconditioned by a Ruge–Stüben hierarchy built once
-    and kept for the later steps (the policy hardly changes between them).
+    converges (expanders: tens of iterations), else — only with ``USE_AMG`` — BiCGSTAB
+    preconditioned by a Ruge–Stüben hierarchy built once and kept for the later steps (the
+    policy hardly changes between them).
     τ is re-solved at every step, warm-started and loosely (``TAU_RTOL``; with the first
     step's τ kept, the steps diverged on a random graph).
     Arrays are those of the renumbered problem (:func:`_renumbered`).
     """
 
     LINEAR_RTOL = 1e-4
+    PLAIN_FIRST = True  # try unpreconditioned BiCGSTAB before building the hierarchy
+    # AMG-preconditioned steps converge (tested) but cost more than the sweeps they replace on
+    # grids (measured, open grid, 10⁵ states, same load: 52 s against 19 s for sweeps alone;
+    # 10⁶: 666 s at load 15 against 282 s at load 12), so by default a stalled BiCGSTAB
+    # hands back to the sweeps
+    USE_AMG = False
     TAU_RTOL = 1e-2     # τ only multiplies δρ, which is small once the sweeps have settled ρ
     MAX_STEPS = 10
 
@@ -219,7 +226,7 @@ class _AverageCostNewton:
         def good(x):   # BiCGSTAB's own measure (2-norm), with room for its rounding
             return np.all(np.isfinite(x)) and float(np.linalg.norm(b - A @ x)) <= 10 * rtol * bn
 
-        if not self.plain_failed and self.ml is None:
+        if self.PLAIN_FIRST and not self.plain_failed and self.ml is None:
             from .linalg import _probe_monitor, _ProbeStalled
             try:
                 with np.errstate(all="ignore"):
@@ -230,6 +237,8 @@ class _AverageCostNewton:
             except _ProbeStalled:
                 pass
             self.plain_failed = True
+        if not self.USE_AMG:
+            raise FloatingPointError("BiCGSTAB stalled on the Newton system")
         if self.ml is None:
             import contextlib
             import io
@@ -261,9 +270,10 @@ class _AverageCostNewton:
         col, row = self.indices, self.row
         off = (row != col)
         inside = off & (row != ref) & (col != ref)
-        for step in range(self.MAX_STEPS):
+        steps = 0
+        for _ in range(self.MAX_STEPS):
             if size <= tol * max(1.0, float(np.abs(v).max())):
-                return v, rho, True, step
+                return v, rho, True, steps
             pi = np.exp(log_pi)
             D = np.bincount(row[off], pi[off], n)
             if not np.all(D > 0):
@@ -285,11 +295,12 @@ class _AverageCostNewton:
             v = v + (a - drho * tau)
             v[ref] = 0.0
             rho = rho + drho
+            steps += 1
             B, log_pi = self.residual(v, rho)
             size = float(np.abs(B).max())
-            if not np.isfinite(size) or size > 10 * best[0]:
+            if not np.isfinite(size) or size > 1e3 * best[0]:   # from a poor start it may rise first
                 break
             if size < best[0]:
                 best = (size, v, rho)
         size, v, rho = best
-        return v, rho, size <= tol * max(1.0, float(np.abs(v).max())), step + 1
+        return v, rho, size <= tol * max(1.0, float(np.abs(v).max())), steps
