@@ -152,6 +152,23 @@ class PendulumLMDPProblemConfig:
     omega_scale: float = 8.0              # features (cos α, sin α, ω/omega_scale)
 
 
+@dataclass
+class MuJoCoLMDPProblemConfig:
+    """Any MuJoCo model as a continuous LMDP (problems/mujoco_lmdp.py): P0 = one step under zero
+    command with actuator noise; per-step cost q(x) + KL."""
+    name: str = "mujoco_lmdp"             # the run's name (a shipped task sets its own)
+    model: str = MISSING                  # an MJCF path, or a shipped model name (nmdp_torch/assets/mujoco)
+    q: str = MISSING                      # FILE.py:function or package.module:function, q(qpos, qvel) per step
+    terminal: Optional[str] = None        # first exit: terminal(qpos, qvel) -> bool tensor
+    terminal_cost: Optional[str] = None   # first exit: terminal_cost(qpos, qvel) (default 0)
+    sigma0: Any = 1.0                     # passive noise ε ~ N(0, σ0²/dt): one value or one per actuator
+    init_qpos: Optional[List[float]] = None   # start state (default: the model's qpos0) ...
+    init_qvel: Optional[List[float]] = None   # ... and velocity (default: zero)
+    vel_scale: float = 8.0                # observation: velocities / vel_scale
+    dt: Optional[float] = None            # override the model's timestep
+    nthread: int = 0                      # MuJoCo rollout threads (0: the calling thread)
+
+
 SCHEMAS = {
     "grid": GridProblemConfig,
     "random_graph": RandomGraphProblemConfig,
@@ -162,4 +179,5 @@ SCHEMAS = {
     "pendulum": PendulumProblemConfig,
     "mujoco": MuJoCoProblemConfig,
     "pendulum_lmdp": PendulumLMDPProblemConfig,
+    "mujoco_lmdp": MuJoCoLMDPProblemConfig,
 }

@@ -70,6 +70,7 @@ RANGES: dict[str, Range] = {
     "problem.control_cost": ge(0), "problem.dt": gt(0), "problem.sigma": gt(0), "problem.sigma0": gt(0),
     "problem.u_max": gt(0), "problem.alpha0": ANY, "problem.omega0": ANY, "problem.nthread": ge(0),
     "problem.terminal_angle": gt(0), "problem.terminal_speed": gt(0), "problem.omega_scale": gt(0),
+    "problem.vel_scale": gt(0),
     # formulation (γ is checked where it is used: IHD only, by the problem)
     "formulation.gamma": ANY,
     # policy

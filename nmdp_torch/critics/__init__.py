@@ -53,8 +53,8 @@ def build_tabular_critic(cfg: DictConfig, problem: TabularProblem, formulation: 
 
 def build_continuous_critic(cfg: DictConfig, problem, formulation: str, gamma: float | None,
                             seed: int) -> Critic:
-    """A critic for continuous states (``problem=pendulum_lmdp``): neural TD(λ) on the
-    problem's features, or LSTD(λ) on a normalised RBF grid over (α, ω) plus a constant."""
+    """A critic for continuous states: neural TD(λ) on the problem's features (any model), or,
+    for ``problem=pendulum_lmdp``, LSTD(λ) on a normalised RBF grid over (α, ω) plus a constant."""
     name = cfg.name
     if name == "td":
         torch.manual_seed(seed)
@@ -62,6 +62,9 @@ def build_continuous_critic(cfg: DictConfig, problem, formulation: str, gamma: f
         return TDCritic(net, problem.features, formulation, gamma, lam=cfg.lam, lr=cfg.lr, epochs=cfg.epochs,
                         minibatch=cfg.minibatch, generator=generator(seed, "critic"))
     if name == "lstd":
+        if problem.name != "pendulum_lmdp":
+            raise ConfigError(f"critic=lstd's RBF grid is laid over the pendulum's (α, ω); problem={problem.name} "
+                              f"has {problem.n} state dimensions: use critic=td (a network on the observation)")
         if value(cfg.features) != "rbf":
             raise ConfigError(f"critic=lstd on problem={problem.name} needs critic.features=rbf "
                               f"(got {value(cfg.features)})")

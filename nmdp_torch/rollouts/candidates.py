@@ -24,12 +24,14 @@ from .tabular import Trajectories
 
 @dataclass
 class CandidateTrajectories(Trajectories):
-    """``states`` (B, L+1, 2); per step t < L: the state cost, KL estimate and first-exit flag;
-    ``succ`` the candidates of every *active* (b, t), sources ordered as ``active.nonzero()``."""
+    """``states`` (B, L+1, n); per step t < L: the state cost, KL estimate, first-exit flag and
+    the terminal cost paid on exit; ``succ`` the candidates of every *active* (b, t), sources
+    ordered as ``active.nonzero()``."""
 
     q: torch.Tensor | None = None               # (B, L) q(x_t)
     kl: torch.Tensor | None = None              # (B, L) KL(Π(·|x_t) ‖ P0(·|x_t)) from the candidates
     terminal_next: torch.Tensor | None = None   # (B, L) x_{t+1} ∈ 𝒯 (first exit)
+    exit_cost: torch.Tensor | None = None       # (B, L) terminal cost of x_{t+1} where it exits, else 0
     succ: Successors | None = None
 
     @property
@@ -58,7 +60,8 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
     fe = formulation == "fe"
     x = problem.initial_states(num) if start is None else start.clone()
     live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
-    states, active, qs, kls, exits, nexts, bases = [x], [], [], [], [], [], []
+    terminal_value = getattr(problem, "terminal_value", None)      # first-exit cost (the pendulum's is 0)
+    states, active, qs, kls, exits, exit_costs, nexts, bases = [x], [], [], [], [], [], [], []
     with torch.no_grad():
         steps = range(horizon) if progress is None else show_progress(range(horizon), horizon, progress)
         for _ in steps:
@@ -71,13 +74,15 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
             qs.append(problem.q(x))
             nxt = problem.next_states(x, succ, succ.sample(log_pi, generator), scheme, M, generator)
             if keep_candidates:
-                nexts.append(succ.next.reshape(num, M, 2))
+                nexts.append(succ.next.reshape(num, M, -1))
                 bases.append(succ.log_base.reshape(num, M))
             hit = problem.is_terminal(nxt) & live if fe else torch.zeros(num, dtype=torch.bool)
             if fe:
                 nxt = torch.where(live[:, None], nxt, x)
             active.append(live)
             exits.append(hit)
+            exit_costs.append(torch.where(hit, terminal_value(nxt), 0.0) if fe and terminal_value
+                              else torch.zeros(num, dtype=torch.float64))
             states.append(nxt)
             x = nxt
             if fe:
@@ -87,11 +92,11 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
     succ = None
     if keep_candidates and nexts:
         mask = act                                             # (B, L): sources in active.nonzero() order
-        nxt = torch.stack(nexts, 1)[mask]                      # (S, M, 2)
+        nxt = torch.stack(nexts, 1)[mask]                      # (S, M, n)
         S = nxt.shape[0]
         succ = Successors(seg=torch.arange(S).repeat_interleave(M), log_base=torch.stack(bases, 1)[mask].reshape(-1),
-                          next=nxt.reshape(S * M, 2), num_sources=S,
+                          next=nxt.reshape(S * M, -1), num_sources=S,
                           source=torch.stack(states[:-1], 1)[mask])
     return CandidateTrajectories(torch.stack(states, 1), act, burn_in=burn_in,
                                  exited=~live if fe else None, q=stack(qs), kl=stack(kls),
-                                 terminal_next=stack(exits, torch.bool), succ=succ)
+                                 terminal_next=stack(exits, torch.bool), exit_cost=stack(exit_costs), succ=succ)

@@ -36,8 +36,9 @@ def trainer_class(algo: str) -> type[Trainer]:
 def build_trainer(cfg: DictConfig, run_dir: str) -> Trainer:
     cls = trainer_class(cfg.algo.name)
     problem = cfg.problem.name
-    mujoco_task = "mujoco" in cls.problems and "model" in cfg.problem   # a config of problem=mujoco
-    if cls.problems and problem not in cls.problems and not mujoco_task:
+    # a shipped task is a config of problem=mujoco (a cost) or problem=mujoco_lmdp (a state cost q)
+    family = ("mujoco_lmdp" if "q" in cfg.problem else "mujoco") if "model" in cfg.problem else problem
+    if cls.problems and problem not in cls.problems and family not in cls.problems:
         raise ConfigError(f"algo={cfg.algo.name} does not train problem={problem} "
                           f"(it trains: {', '.join(cls.problems)})")
     formulation = str(cfg.formulation.name)

@@ -1,5 +1,5 @@
 """Theorem 8 actor-critic on a continuous LMDP, with the tilt realised by candidates
-(``problem=pendulum_lmdp``; MATH.md §5–7, docs/pendulum_lmdp.md).
+(``problem=pendulum_lmdp``, ``problem=mujoco_lmdp`` and its tasks; MATH.md §5–7, docs/pendulum_lmdp.md).
 
 One iteration, read top to bottom in :meth:`CandidateActorCriticTrainer.train_step`:
 
@@ -13,8 +13,8 @@ One iteration, read top to bottom in :meth:`CandidateActorCriticTrainer.train_st
    of the visited states) inside a KL trust region, or Adam.
 
 The objective J of the final policy is estimated by Monte Carlo on the real MuJoCo dynamics
-(:func:`monte_carlo_objective`) and compared with the exact optimum of the discretised
-problem (:mod:`nmdp_torch.exact.pendulum_lmdp`).
+(:func:`monte_carlo_objective`) and, for the pendulum, compared with the exact optimum of the
+discretised problem (:mod:`nmdp_torch.exact.pendulum_lmdp`); a general model has no ground truth.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from ..exact import pendulum_lmdp as ground_truth
 from ..gradients.infinite_horizon import theorem8_gradient
 from ..gradients.natural import natural_direction
 from ..policies import build_continuous_policy
-from ..problems.pendulum_lmdp import PendulumLMDP
+from ..problems.mujoco_lmdp import build_continuous_lmdp
 from ..problems.successors import Successors
 from ..rollouts.candidates import CandidateTrajectories, sample_candidate_trajectories
 from ..seeding import generator
@@ -44,7 +44,7 @@ from .base import Trainer
 
 
 class CandidateActorCriticTrainer(Trainer):
-    problems = ("pendulum_lmdp",)
+    problems = ("pendulum_lmdp", "mujoco_lmdp")
     formulations = ("fe", "ihd", "ih")
     progress_keys = ("objective", "relative_gap", "kl_per_step", "critic_td_loss")
 
@@ -53,7 +53,7 @@ class CandidateActorCriticTrainer(Trainer):
         self.formulation = value(cfg.formulation.name)
         self.gamma = float(cfg.formulation.gamma) if self.formulation == "ihd" else None
         self.gbar = self.gamma if self.formulation == "ihd" else 1.0
-        self.problem = PendulumLMDP.from_config(cfg.problem)
+        self.problem = build_continuous_lmdp(cfg.problem)
         a = cfg.algo
         self.scheme, self.M = value(a.candidate_scheme), int(a.candidates)
         self.num_trajectories = (int(a.num_trajectories) if a.num_trajectories is not None
@@ -63,10 +63,14 @@ class CandidateActorCriticTrainer(Trainer):
         self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
         if int(a.eval_candidates) < 2:                             # ... and the final evaluation's
             raise ConfigError(f"algo.eval_candidates must be >= 2, got {a.eval_candidates}")
+        if self.formulation == "fe" and not getattr(self.problem, "has_terminal", True):
+            raise ConfigError(f"formulation=fe on problem={self.problem.name} needs a terminal set "
+                              f"(problem.terminal=FILE.py:function)")
         if self.formulation == "fe" and bool(self.problem.is_terminal(self.problem.start)):
-            raise ConfigError("the start state (problem.alpha0, problem.omega0) is already in the first-exit "
-                              "target (problem.terminal_angle, problem.terminal_speed): nothing to learn")
-        self.reference = ground_truth.reference(self.problem, self.formulation, self.gamma)
+            raise ConfigError("the start state is already in the first-exit target set: nothing to learn")
+        # ground truth: the pendulum's discretisation; a general model has none
+        self.reference = (ground_truth.reference(self.problem, self.formulation, self.gamma)
+                          if hasattr(self.problem, "discretise") else None)
         torch.manual_seed(cfg.seed)                               # network initialisations
         self.policy = build_continuous_policy(cfg.policy, self.problem)
         self.params = list(self.policy.parameters())
@@ -80,8 +84,11 @@ class CandidateActorCriticTrainer(Trainer):
         self.env_steps = 0
 
     @property
-    def optimum(self) -> float:
-        return float(self.reference["optimum_discretised"])
+    def optimum(self) -> float | None:
+        return None if self.reference is None else float(self.reference["optimum_discretised"])
+
+    def gap(self, J: float) -> float | None:
+        return None if self.optimum is None else (J - self.optimum) / abs(self.optimum)
 
     # ------------------------------------------------------------------ one iteration
     def train_step(self, iteration: int) -> dict[str, float]:
@@ -135,13 +142,15 @@ class CandidateActorCriticTrainer(Trainer):
         L = traj.active.shape[1]
         stationary = (torch.arange(L) >= traj.burn_in).expand_as(traj.active)
         term = traj.terminal_next & traj.active if self.formulation == "fe" else torch.zeros_like(traj.active)
-        return CriticBatch(traj.states, traj.active, traj.cost, term, torch.zeros_like(traj.cost), stationary)
+        return CriticBatch(traj.states, traj.active, traj.cost, term, traj.exit_cost, stationary)
 
     def candidate_values(self, succ: Successors) -> torch.Tensor:
-        """v(x') at every candidate, with the terminal value 0 on first-exit arrivals."""
+        """v(x') at every candidate, with the terminal cost (the pendulum's: 0) on first-exit arrivals."""
         v = self.critic.values(succ.next)
         if self.formulation == "fe":
-            v = torch.where(self.problem.is_terminal(succ.next), torch.zeros_like(v), v)
+            exit_value = (self.problem.terminal_value(succ.next) if hasattr(self.problem, "terminal_value")
+                          else torch.zeros_like(v))
+            v = torch.where(self.problem.is_terminal(succ.next), exit_value, v)
         return v
 
     def fisher_subsample(self, succ: Successors, mu: torch.Tensor, iteration: int):
@@ -161,7 +170,8 @@ class CandidateActorCriticTrainer(Trainer):
         out = {"objective": distributed.all_reduce_mean_scalar(J),
                "kl_per_step": distributed.all_reduce_mean_scalar(float(traj.kl[act].mean())),
                "state_cost_per_step": distributed.all_reduce_mean_scalar(float(traj.q[act].mean()))}
-        out["relative_gap"] = (out["objective"] - self.optimum) / abs(self.optimum)
+        if self.optimum is not None:
+            out["relative_gap"] = self.gap(out["objective"])
         if self.formulation == "fe":
             out["exit_fraction"] = distributed.all_reduce_mean_scalar(float(traj.exited.double().mean()))
         return out
@@ -184,11 +194,11 @@ class CandidateActorCriticTrainer(Trainer):
         mc = self.evaluate_objective(int(a.eval_rollouts), self.cfg.seed,
                                      progress="final evaluation, steps" if shown else None)
         return {"objective": mc["objective"], "objective_stderr": mc["stderr"],
-                "optimum_discretised": self.optimum,
-                "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
+                "optimum_discretised": self.optimum, "relative_gap": self.gap(mc["objective"]),
+                **({"optimum": None} if self.reference is None else {}),
                 "env_steps": self.env_steps * self.world_size, "formulation": self.formulation,
                 "problem": self.problem.name, "candidate_scheme": self.scheme, "candidates": self.M,
-                "reference_grid": self.reference.get("grid"),
+                "reference_grid": None if self.reference is None else self.reference.get("grid"),
                 "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
 
     # ------------------------------------------------------------------ checkpoints
@@ -212,12 +222,20 @@ class CandidateActorCriticTrainer(Trainer):
 
     # ------------------------------------------------------------------ evaluate.py
     def evaluate(self, eval_cfg, out_dir: str) -> dict[str, Any]:
-        from ..problems.pendulum_lmdp_viz import animate, plot_evaluation
         mc = self.evaluate_objective(int(eval_cfg.num_rollouts), int(eval_cfg.seed), progress="evaluation, steps")
         metrics = {"objective": mc["objective"], "objective_stderr": mc["stderr"],
-                   "optimum_discretised": self.optimum,
-                   "relative_gap": (mc["objective"] - self.optimum) / abs(self.optimum),
+                   "optimum_discretised": self.optimum, "relative_gap": self.gap(mc["objective"]),
                    "formulation": self.formulation, **{k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
+        if not hasattr(self.problem, "discretise"):          # a general model: its rollouts against time
+            from ..problems.mujoco_lmdp import plot_lmdp_rollouts
+            show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
+                                                 self.formulation, value(self.cfg.algo.eval_scheme),
+                                                 int(self.cfg.algo.eval_candidates),
+                                                 generator(int(eval_cfg.seed), "plot"), keep_candidates=False)
+            metrics["figure"] = plot_lmdp_rollouts(self.problem, show, os.path.join(out_dir, "evaluation.png"),
+                                                   title=f"{self.problem.name}, {self.formulation}")
+            return metrics
+        from ..problems.pendulum_lmdp_viz import animate, plot_evaluation
         grid = ground_truth.solve_on_grid(self.problem, self.formulation, self.gamma,
                                           *ground_truth.PLOT_GRID)
         show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
@@ -241,14 +259,14 @@ class CandidateActorCriticTrainer(Trainer):
 
 # ---------------------------------------------------------------------- helpers
 def per_run_costs(traj: CandidateTrajectories, formulation: str, gamma: float | None) -> torch.Tensor:
-    """Each rollout's realised objective: Σ γ^t c_t (IHD), Σ c_t (FE, terminal cost 0), or the
+    """Each rollout's realised objective: Σ γ^t c_t (IHD), Σ c_t plus the exit cost (FE), or the
     post-burn-in average cost (IH); c_t = q(x_t) + KL(x_t)."""
     c = traj.cost
     L = c.shape[1]
     if formulation == "ihd":
         return (c * gamma ** torch.arange(L, dtype=torch.float64)).sum(1)
     if formulation == "fe":
-        return c.sum(1)
+        return c.sum(1) + (traj.exit_cost.sum(1) if traj.exit_cost is not None else 0.0)
     keep = torch.arange(L) >= traj.burn_in
     return (c * keep).sum(1) / max(1, L - traj.burn_in)
 
@@ -266,7 +284,7 @@ def evaluation_horizon(formulation: str, gamma: float | None, burn_in: int) -> i
     return 2000 if formulation == "fe" else burn_in + 1000
 
 
-def monte_carlo_objective(problem: PendulumLMDP, policy, formulation: str, gamma: float | None, num: int,
+def monte_carlo_objective(problem, policy, formulation: str, gamma: float | None, num: int,
                           candidates: int, kl_nodes: int, gen: torch.Generator, *,
                           burn_in: int = 200, scheme: str = "cells", progress: str | None = None) -> dict[str, float]:
     """J of the continuous tilted policy Π_θ ∝ P0 exp(−f_θ) on the real MuJoCo dynamics.

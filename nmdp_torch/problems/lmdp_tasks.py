@@ -1,0 +1,41 @@
+"""State costs and terminal sets of the shipped continuous-LMDP tasks (``conf/problem/<task>_lmdp.yaml``).
+
+Each ``q(qpos, qvel)`` is a cost *per step* on float64 tensors with leading batch dimensions; each
+``terminal(qpos, qvel)`` a bool tensor of the batch shape. The KL(Π‖P0) of a step is added by the
+LMDP itself: tilting the mean of the actuator noise by u for one step costs u² dt / (2 σ0²), so σ0
+is the price of control (docs/mujoco_lmdp.md explains the settings).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def _upright_error(theta: torch.Tensor) -> torch.Tensor:
+    """|θ − π| wrapped into [0, π]: 0 upright, π hanging down."""
+    return (torch.remainder(theta, 2 * math.pi) - math.pi).abs()
+
+
+def cartpole_q(qpos, qvel):
+    """0.1 (1 + cos θ) + 0.05 (1 − exp(−x²/2)) per step (dt = 0.02): 10 per second hanging down, 0
+    upright over the origin. The cart term keeps it near the middle of its (unbounded) rail and is
+    bounded: under P0 the cart's position is a noise-driven double integrator, and an unbounded
+    x² would give a wandering policy an unbounded, heavy-tailed cost."""
+    x, theta = qpos[..., 0], qpos[..., 1]
+    return 0.1 * (1 + torch.cos(theta)) + 0.05 * (1 - torch.exp(-0.5 * x ** 2))
+
+
+def cartpole_upright(qpos, qvel):
+    """First exit: the pole within 0.3 rad of upright, slow (|θ̇| < 1.5), the cart slow (|ẋ| < 1)
+    and within 1 m of the origin."""
+    return ((_upright_error(qpos[..., 1]) < 0.3) & (qvel[..., 1].abs() < 1.5)
+            & (qvel[..., 0].abs() < 1.0) & (qpos[..., 0].abs() < 1.0))
+
+
+def acrobot_q(qpos, qvel):
+    """0.05 (2 + cos q1 + cos(q1 + q2)) per step: 0.2 hanging straight down, 0 with both links
+    upright (the tip height, shifted and scaled)."""
+    q1, q2 = qpos[..., 0], qpos[..., 1]
+    return 0.05 * (2 + torch.cos(q1) + torch.cos(q1 + q2))

@@ -1,0 +1,284 @@
+"""Any MuJoCo model as a continuous LMDP (Theorem 8 on the user's own system; docs/MATH.md §5, §7).
+
+The world (``problem=mujoco_lmdp``, and the shipped configs ``problem=cartpole_lmdp|acrobot_lmdp``):
+
+* state x = (qpos, qvel) of an MJCF model of hinge and slide joints (the models
+  :func:`~nmdp_torch.problems.mujoco_nmdp.check_model` accepts); hinge angles are wrapped into
+  [−π, π) after every step (the observation sees them through cos/sin, so nothing is lost);
+* **passive dynamics** P0(x'|x): one MuJoCo step with **zero command** and actuator noise
+  ε ~ N(0, diag(σ0²)/dt), one σ0 per actuator (m = the number of actuators, m ≤ nv);
+* per-step cost q(x) + KL(Π(·|x) ‖ P0(·|x)), q the user's ``q(qpos, qvel)`` (a state-cost *per
+  step*, not a rate: the LMDP's per-step KL is not multiplied by dt either);
+* first exit: a user predicate ``terminal(qpos, qvel) -> bool`` and an optional
+  ``terminal_cost(qpos, qvel)`` (default 0); discounted (γ) and average cost need neither;
+* start: ``init_qpos`` / ``init_qvel`` (default the model's qpos0, at rest).
+
+Policies tilt P0 by exp(−f_θ(x')), realised by M **candidates** per state (MATH.md §7), exactly as
+for the pendulum (:mod:`nmdp_torch.problems.pendulum_lmdp`), now with m-dimensional noise:
+
+* ``random``: M draws of ε ~ N(0, diag σ²), base weights 1/M (any m);
+* ``gauss_hermite``: the tensor product of k Gauss–Hermite nodes per actuator, M = k^m
+  (exact for polynomials of degree < 2k in each ε_i);
+* ``cells``: the tensor product of k equal cells per actuator, M = k^m, m ≤ 2 (for larger m
+  the cells no longer resolve the tilt at a usable M); once a cell is chosen the noise is
+  redrawn from P0 inside it, coordinate by coordinate, so the process is exactly P0 tilted by
+  f held at the cell's centre — the same unbiased evaluation as the pendulum's, per coordinate
+  within the cell width 2·CELL_RANGE/k standard deviations of Π_θ.
+
+There is no exact ground truth for a general model (no discretisation is feasible beyond two
+state dimensions); first exit has the path-integral certificate instead (docs/MATH.md).
+For m = 1 on the shipped pendulum model with the pendulum's q this class produces the same
+candidates and next states as :class:`~nmdp_torch.problems.pendulum_lmdp.PendulumLMDP`
+(tests/test_mujoco_lmdp.py checks it to round-off).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError, UserError
+from .mujoco_nmdp import MuJoCoNMDP, _per_actuator, load_function, load_mjcf
+from .pendulum_lmdp import SCHEMES, cell_edges, gauss_hermite, noise_cells
+from .successors import Successors
+
+D = torch.float64
+
+
+def tensor_size(M: int, m: int, scheme: str) -> int:
+    """k with k^m = M (the nodes per actuator of a tensor-product scheme), or a one-line error."""
+    k = int(round(M ** (1.0 / m)))
+    for c in (k - 1, k, k + 1):
+        if c >= 1 and c ** m == M:
+            return c
+    near = max(1, k) ** m
+    raise ConfigError(f"algo.candidates={M}: the {scheme} scheme is a tensor product over the {m} actuators, "
+                      f"so M must be k^{m} (e.g. {near} or {(max(1, k) + 1) ** m})")
+
+
+def tensor_nodes(nodes: torch.Tensor, log_w: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The m-fold tensor product of 1-D nodes (k,) with log weights (k,): (k^m, m) and (k^m,),
+    ordered with the last coordinate fastest (flat index = Σ_i idx_i k^(m−1−i))."""
+    grids = torch.meshgrid(*([nodes] * m), indexing="ij")
+    lw = torch.meshgrid(*([log_w] * m), indexing="ij")
+    return torch.stack([g.reshape(-1) for g in grids], -1), sum(w.reshape(-1) for w in lw)
+
+
+class MuJoCoLMDP:
+    """A MuJoCo model as a continuous LMDP: passive dynamics, state cost, terminal set, candidates.
+
+    The same interface as :class:`~nmdp_torch.problems.pendulum_lmdp.PendulumLMDP` (what the
+    candidate rollouts, the Theorem 8 trainer and its critics read), for any state size n and
+    any number m of actuators.
+    """
+
+    def __init__(self, model, q: Callable, *, sigma0=1.0, terminal: Optional[Callable] = None,
+                 terminal_cost: Optional[Callable] = None, init_qpos=None, init_qvel=None,
+                 vel_scale: float = 8.0, dt: Optional[float] = None, nthread: int = 0,
+                 name: str = "mujoco_lmdp", model_name: str = "model", cost_name: str = ""):
+        if not vel_scale > 0:
+            raise ConfigError(f"problem.vel_scale must be positive, got {vel_scale}")
+        zero_cost = lambda qpos, qvel, ctrl: torch.zeros(qpos.shape[:-1], dtype=D)
+        # the simulator: stepping, observations, start state, model checks (zero command: u = ε)
+        self.sim = MuJoCoNMDP(model, zero_cost, horizon=1, sigma=sigma0, init_qpos=init_qpos,
+                              init_qvel=init_qvel, dt=dt, nthread=nthread, name=name, model_name=model_name)
+        self.sigma0 = torch.tensor(_per_actuator(sigma0, self.sim.m, "problem.sigma0"), dtype=D)
+        if not (self.sigma0 > 0).all():
+            raise ConfigError(f"problem.sigma0 must be positive (the LMDP's price of control), got "
+                              f"{self.sigma0.tolist()}")
+        self.name, self.model_name, self.cost_name = name, model_name, cost_name
+        self.nq, self.nv, self.m = self.sim.nq, self.sim.nv, self.sim.m
+        self.n = self.nq + self.nv
+        self.dt = self.sim.dt
+        self.vel_scale = float(vel_scale)
+        self.q_fn, self.terminal_fn, self.terminal_cost_fn = q, terminal, terminal_cost
+        self.start = torch.cat([self.sim.init_qpos, self.sim.init_qvel])
+        self.hinge = torch.cat([self.sim.hinge, torch.zeros(self.nv, dtype=torch.bool)])
+        self._check_functions()
+
+    def _check_functions(self) -> None:
+        """Call the user's functions on a (2, 3) batch of start states; one line if one misbehaves."""
+        x = self.start.expand(2, 3, self.n).clone()
+        for what, fn, dtype in (("problem.q", self.q_fn, D), ("problem.terminal", self.terminal_fn, torch.bool),
+                                ("problem.terminal_cost", self.terminal_cost_fn, D)):
+            if fn is None:
+                continue
+            try:
+                out = fn(x[..., :self.nq], x[..., self.nq:])
+            except Exception as e:
+                raise UserError(f"{what}: calling it on (qpos, qvel) of shape (2, 3, ·) failed: "
+                                f"{type(e).__name__}: {e}".splitlines()[0]) from None
+            if not isinstance(out, torch.Tensor) or tuple(out.shape) != (2, 3):
+                shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+                raise UserError(f"{what}: must return a tensor of the batch shape (2, 3) for inputs of "
+                                f"shape (2, 3, ·), got {shape}")
+            if dtype is torch.bool and out.dtype is not torch.bool:
+                raise UserError(f"{what}: must return a bool tensor, got {out.dtype}")
+            if dtype is D and not torch.isfinite(out.to(D)).all():
+                raise UserError(f"{what}: returned non-finite values at the start state")
+
+    def settings(self) -> dict:
+        return {"model": self.model_name, "cost": self.cost_name, "dt": self.dt,
+                "sigma0": self.sigma0.tolist(), "start": self.start.tolist()}
+
+    # ------------------------------------------------------------------ the world
+    @property
+    def noise_std(self) -> torch.Tensor:
+        """(m,) standard deviation of the actuator noise ε: σ0/√dt."""
+        return self.sigma0 / math.sqrt(self.dt)
+
+    @property
+    def has_terminal(self) -> bool:
+        return self.terminal_fn is not None
+
+    def q(self, states: torch.Tensor) -> torch.Tensor:
+        """State cost per step of states (..., n)."""
+        return self.q_fn(states[..., :self.nq], states[..., self.nq:]).to(D)
+
+    def is_terminal(self, states: torch.Tensor) -> torch.Tensor:
+        """First exit: the user's predicate (all False without one)."""
+        if self.terminal_fn is None:
+            return torch.zeros(states.shape[:-1], dtype=torch.bool)
+        return self.terminal_fn(states[..., :self.nq], states[..., self.nq:])
+
+    def terminal_value(self, states: torch.Tensor) -> torch.Tensor:
+        """The first-exit cost of arriving at terminal states (..., n) (0 without a terminal_cost)."""
+        if self.terminal_cost_fn is None:
+            return torch.zeros(states.shape[:-1], dtype=D)
+        return self.terminal_cost_fn(states[..., :self.nq], states[..., self.nq:]).to(D)
+
+    def features(self, states: torch.Tensor) -> torch.Tensor:
+        """The model's observation: hinge angles as (cos, sin), slides raw, velocities / vel_scale."""
+        return self.sim.observation(states, self.vel_scale)
+
+    def step(self, states: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """One batched MuJoCo step of states (..., n) under zero command plus noise (..., m)
+        (for m = 1 a trailing actuator axis may be left out) → (..., n), hinge angles wrapped."""
+        shape = states.shape[:-1]
+        u = noise.reshape(*shape, self.m) if noise.shape != (*shape, self.m) else noise
+        x = states.reshape(-1, self.n)
+        qpos, qvel = self.sim.step(x[:, :self.nq], x[:, self.nq:], u.reshape(-1, self.m))
+        out = torch.cat([qpos, qvel], -1)
+        out = torch.where(self.hinge, torch.remainder(out + math.pi, 2 * math.pi) - math.pi, out)
+        return out.reshape(*shape, self.n)
+
+    def initial_states(self, num: int) -> torch.Tensor:
+        return self.start.expand(num, self.n).clone()
+
+    # ------------------------------------------------------------------ candidates
+    def noise_nodes(self, scheme: str, M: int, num: int,
+                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Actuator noise values (num, M, m) and their log base weights (num, M)."""
+        if M < 1:
+            raise ConfigError(f"algo.candidates must be >= 1, got {M}")
+        m, std = self.m, self.noise_std
+        if scheme == "random":
+            eps = torch.randn(num, M, m, generator=generator, dtype=D) * std
+            return eps, torch.full((num, M), -math.log(M), dtype=D)
+        if scheme == "gauss_hermite":
+            x, log_w = tensor_nodes(*gauss_hermite(tensor_size(M, m, scheme)), m)
+        elif scheme == "cells":
+            if m > 2:
+                raise ConfigError(f"algo.candidate_scheme=cells is for at most 2 actuators (this model has {m}): "
+                                  f"use random or gauss_hermite")
+            x, log_w = tensor_nodes(*noise_cells(tensor_size(M, m, scheme)), m)
+        else:
+            raise ConfigError(f"algo.candidate_scheme must be one of {', '.join(SCHEMES)}, got {scheme!r}")
+        return (x * std).expand(num, M, m), log_w.expand(num, M)
+
+    def candidates(self, states: torch.Tensor, scheme: str, M: int,
+                   generator: torch.Generator | None = None) -> Successors:
+        """M candidate successors of each of the B states (B, n) through one batched MuJoCo step
+        of B·M states: a :class:`Successors` set with segment b for source b."""
+        B = states.shape[0]
+        eps, log_base = self.noise_nodes(scheme, M, B, generator)
+        src = states.unsqueeze(1).expand(B, M, self.n)
+        nxt = self.step(src, eps).reshape(B * M, self.n)
+        return Successors(seg=torch.arange(B).repeat_interleave(M), log_base=log_base.reshape(-1), next=nxt,
+                          num_sources=B, source=states)
+
+    def next_states(self, states: torch.Tensor, succ: Successors, pick: torch.Tensor, scheme: str, M: int,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+        """The drawn candidates, or for ``cells`` the noise redrawn from P0 inside the chosen cell."""
+        if scheme != "cells":
+            return succ.next[pick]
+        return self.redraw_in_cells(states, pick % M, M, generator)
+
+    def redraw_in_cells(self, states: torch.Tensor, cells: torch.Tensor, M: int,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+        """``cells``: successors (B, n) with each noise coordinate drawn from P0 restricted to its
+        cell of the chosen flat cell index (B,) (inverse CDF of the truncated normal, the upper
+        half mirrored so that tail masses stay accurate)."""
+        k = tensor_size(M, self.m, "cells")
+        edges = cell_edges(k)
+        idx = torch.stack([(cells // k ** (self.m - 1 - i)) % k for i in range(self.m)], -1)   # (B, m)
+        lo, hi = edges[idx], edges[idx + 1]
+        upper = lo + hi > 0
+        a, b = torch.where(upper, -hi, lo), torch.where(upper, -lo, hi)
+        pa, pb = torch.special.ndtr(a), torch.special.ndtr(b)
+        u = torch.rand(cells.shape[0], self.m, generator=generator, dtype=D)
+        z = torch.special.ndtri((pa + u * (pb - pa)).clamp(1e-300, 1 - 1e-16))
+        z = torch.where(upper, -z, z)
+        return self.step(states, z * self.noise_std)
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+# ---------------------------------------------------------------------- from a config
+def build_continuous_lmdp(cfg):
+    """The continuous LMDP of a ``conf/problem`` node: the pendulum (``problem=pendulum_lmdp``, with
+    its discretised ground truth) or any MuJoCo model (``problem=mujoco_lmdp`` and the shipped task
+    configs built on it)."""
+    if cfg.name == "pendulum_lmdp":
+        from .pendulum_lmdp import PendulumLMDP
+        return PendulumLMDP.from_config(cfg)
+    q = load_function(cfg.q, "problem.q")
+    terminal = None if cfg.terminal is None else load_function(cfg.terminal, "problem.terminal")
+    terminal_cost = (None if cfg.terminal_cost is None
+                     else load_function(cfg.terminal_cost, "problem.terminal_cost"))
+    model = load_mjcf(str(cfg.model))
+    sigma0 = cfg.sigma0
+    try:
+        sigma0 = [float(v) for v in sigma0]
+    except TypeError:
+        sigma0 = float(sigma0)
+    lists = lambda x: None if x is None else [float(v) for v in x]
+    return MuJoCoLMDP(model, q, sigma0=sigma0, terminal=terminal, terminal_cost=terminal_cost,
+                      init_qpos=lists(cfg.init_qpos), init_qvel=lists(cfg.init_qvel),
+                      vel_scale=float(cfg.vel_scale), dt=cfg.dt, nthread=int(cfg.nthread), name=str(cfg.name),
+                      model_name=os.path.splitext(os.path.basename(str(cfg.model)))[0],
+                      cost_name="|".join(str(s) for s in (cfg.q, cfg.terminal, cfg.terminal_cost) if s))
+
+
+# ---------------------------------------------------------------------- pictures
+def plot_lmdp_rollouts(problem: MuJoCoLMDP, traj, path: str, title: str = "") -> str:
+    """qpos (one panel per coordinate, hinge angles in [−π, π)) and the state cost q against time
+    for a few rollouts of the final policy (``traj`` from the candidate rollouts); returns ``path``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import mujoco
+
+    states = traj.states
+    T = states.shape[1]
+    t = np.arange(T) * problem.dt
+    fig, axes = plt.subplots(problem.nq + 1, 1, figsize=(7, 2.0 * (problem.nq + 1)), sharex=True)
+    for i in range(problem.nq):
+        for r in range(states.shape[0]):
+            axes[i].plot(t, states[r, :, i].numpy(), lw=0.9)
+        j = int(problem.sim.model.dof_jntid[i]) if i < problem.nv else i
+        axes[i].set_ylabel(mujoco.mj_id2name(problem.sim.model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"qpos[{i}]")
+    for r in range(states.shape[0]):
+        axes[-1].plot(t, problem.q(states[r]).numpy(), lw=0.9)
+    axes[-1].set_ylabel("q(x)")
+    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
