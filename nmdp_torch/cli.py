@@ -142,6 +142,7 @@ def run_evaluate(cfg: DictConfig) -> dict:
         validate(cfg)
         ckpt = load_checkpoint(cfg.checkpoint)
         train_cfg = OmegaConf.create(ckpt["config"])
+        train_cfg.device = cfg.device              # evaluate.py's device, checked by the trainer
         torch.set_num_threads(max(1, int(cfg.num_threads)))
         seed_everything(int(cfg.seed))
         out_dir = _run_dir()

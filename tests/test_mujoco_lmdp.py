@@ -173,3 +173,17 @@ def test_cli_refusals_are_one_line(tmp_path):
     assert r.returncode != 0 and "use critic=td" in r.stderr
     for res in (r,):
         assert "Traceback" not in res.stderr
+
+
+def test_device_other_than_cpu_is_refused_in_one_line(tmp_path):
+    """device= is no longer accepted and ignored: a trainer without a GPU path says so."""
+    from nmdp_torch.trainers.base import check_device
+    check_device("cpu", "actor_critic")
+    with pytest.raises(ConfigError, match="runs on the CPU only"):
+        check_device("cuda", "candidate_actor_critic")
+    with pytest.raises(ConfigError, match="is not a torch device"):
+        check_device("gpu0", "ppo")
+    r = _run([os.path.join(ROOT, "train.py"), "device=cuda", "algo.iterations=1", f"hydra.run.dir={tmp_path}/r"],
+             tmp_path)
+    assert r.returncode != 0 and "device=cuda: algo=actor_critic runs on the CPU only" in r.stderr
+    assert "Traceback" not in r.stderr

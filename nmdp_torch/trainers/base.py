@@ -48,6 +48,7 @@ class Trainer:
         self.overrides: list[str] = []
         self.resumed_from: str | None = None   # the checkpoint this run continues, if any
         self.rank, self.world_size = distributed.world()
+        check_device(str(cfg.get("device", "cpu")), cfg.algo.name)
 
     # ------------------------------------------------------------ to implement
     def train_step(self, iteration: int) -> dict[str, float]:
@@ -158,6 +159,19 @@ class Trainer:
             where = self.checkpoint_path if os.path.exists(self.checkpoint_path) else "none written yet"
             raise NonFiniteError(f"iteration {it + 1}: non-finite {', '.join(bad)}; stopped. "
                                  f"Last good checkpoint: {where}")
+
+
+def check_device(device: str, algo: str) -> None:
+    """``device=cpu`` is what every trainer runs on; anything else is refused in one line rather
+    than accepted and ignored (no trainer has a GPU path yet)."""
+    if device == "cpu":
+        return
+    try:
+        torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"device={device!r} is not a torch device (use device=cpu)") from None
+    raise ConfigError(f"device={device}: algo={algo} runs on the CPU only (no trainer has a GPU path yet; "
+                      f"MuJoCo steps on the CPU regardless): use device=cpu")
 
 
 def report(trainer: Trainer, metrics: dict[str, Any]) -> None:

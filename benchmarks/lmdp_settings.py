@@ -1,0 +1,65 @@
+"""Does the optimum of a continuous-LMDP task swing up? Its deterministic limit, measured independently
+of the policy-gradient code.
+
+In an LMDP tilting the actuator noise's mean by u for one step costs KL = u² dt / (2σ0²), so the
+noise-free limit of the task is the optimal-control problem with running cost rate
+q(x)/dt + u²/(2σ0²). Multi-start iLQR (nmdp_torch/exact/trajopt.py) over an H-second window
+gives its open-loop optimum; compared with the cost of staying down (u = 0) it says whether
+swinging up pays at these settings (docs/mujoco_lmdp.md). The stochastic LMDP pays more for
+balancing (the tilt cannot cancel the noise for free), so this is evidence, not proof.
+
+    python benchmarks/lmdp_settings.py                      # cartpole and acrobot, 4 s, 8 starts
+    python benchmarks/lmdp_settings.py --tasks cartpole --sigma0 1.0 1.5 2.0
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
+from benchmarks._common import table, write_results  # noqa: E402
+from nmdp_torch.exact.trajopt import optimise  # noqa: E402
+from nmdp_torch.problems import lmdp_tasks  # noqa: E402
+from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP, load_mjcf  # noqa: E402
+
+STATE_COSTS = {"cartpole": lmdp_tasks.cartpole_q, "acrobot": lmdp_tasks.acrobot_q}
+
+
+def deterministic_limit(task: str, sigma0: float, seconds: float, starts: int, seed: int = 0) -> dict:
+    q = STATE_COSTS[task]
+    model = load_mjcf(task)
+    dt = float(model.opt.timestep)
+    rate = lambda qpos, qvel, u: q(qpos, qvel) / dt + (u ** 2).sum(-1) / (2 * sigma0 ** 2)
+    T = int(round(seconds / dt))
+    problem = MuJoCoNMDP(model, rate, horizon=T, sigma=0.0, command_bound=60.0)   # the tilt is unbounded
+    t0 = time.perf_counter()
+    ref = optimise(problem, starts=starts, seed=seed)
+    u = torch.tensor(ref["controls"], dtype=torch.float64).reshape(1, T, problem.m)
+    qpos, _ = problem.open_loop(u)
+    down = float(problem.open_loop_cost(torch.zeros(1, T, problem.m))[0])
+    return {"task": task, "sigma0": sigma0, "seconds": seconds, "starts": starts,
+            "J_swing": float(ref["J_star"]), "J_stay_down": down, "swing_pays": float(ref["J_star"]) < down,
+            "final_qpos": [round(float(v), 4) for v in qpos[0, -1]], "max_abs_u": float(u.abs().max()),
+            "distinct_optima": ref.get("distinct_optima"), "wall_s": time.perf_counter() - t0}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", nargs="+", default=["cartpole", "acrobot"])
+    ap.add_argument("--sigma0", nargs="+", type=float, default=[1.5])
+    ap.add_argument("--seconds", type=float, default=4.0)
+    ap.add_argument("--starts", type=int, default=8)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = [deterministic_limit(t, s, args.seconds, args.starts) for t in args.tasks for s in args.sigma0]
+    print(table(rows, ["task", "sigma0", "seconds", "J_swing", "J_stay_down", "swing_pays", "final_qpos",
+                       "max_abs_u", "distinct_optima", "wall_s"]))
+    print(write_results("lmdp_settings", {"rows": rows}))
+
+
+if __name__ == "__main__":
+    main()
