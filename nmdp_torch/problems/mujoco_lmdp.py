@@ -257,7 +257,7 @@ def build_continuous_lmdp(cfg):
 
 # ---------------------------------------------------------------------- pictures
 def plot_lmdp_rollouts(problem: MuJoCoLMDP, traj, path: str, title: str = "") -> str:
-    """qpos (one panel per coordinate, hinge angles in [−π, π)) and the state cost q against time
+    """qpos (one panel per coordinate, hinge angles unwrapped) and the state cost q against time
     for a few rollouts of the final policy (``traj`` from the candidate rollouts); returns ``path``."""
     import matplotlib
     matplotlib.use("Agg")
@@ -270,7 +270,8 @@ def plot_lmdp_rollouts(problem: MuJoCoLMDP, traj, path: str, title: str = "") ->
     fig, axes = plt.subplots(problem.nq + 1, 1, figsize=(7, 2.0 * (problem.nq + 1)), sharex=True)
     for i in range(problem.nq):
         for r in range(states.shape[0]):
-            axes[i].plot(t, states[r, :, i].numpy(), lw=0.9)
+            y = states[r, :, i].numpy()
+            axes[i].plot(t, np.unwrap(y) if bool(problem.hinge[i]) else y, lw=0.9)   # no 2π jumps
         j = int(problem.sim.model.dof_jntid[i]) if i < problem.nv else i
         axes[i].set_ylabel(mujoco.mj_id2name(problem.sim.model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"qpos[{i}]")
     for r in range(states.shape[0]):
