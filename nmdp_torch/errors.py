@@ -31,3 +31,8 @@ class ConfigError(UserError):
 
 class NonFiniteError(RuntimeError):
     """Training produced a NaN/inf; the last good checkpoint is kept."""
+
+
+class SimulationError(UserError):
+    """The simulator diverged at the problem's settings (e.g. a timestep too large for the speeds
+    reached): said in one line, with what to change, instead of a silently wrong transition."""

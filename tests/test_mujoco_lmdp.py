@@ -187,3 +187,14 @@ def test_device_other_than_cpu_is_refused_in_one_line(tmp_path):
              tmp_path)
     assert r.returncode != 0 and "device=cuda: algo=actor_critic runs on the CPU only" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_a_diverged_simulation_is_an_error_not_a_reset():
+    """MuJoCo resets a diverged state to qpos0 with a warning: the LMDP step must refuse it loudly."""
+    from nmdp_torch.errors import SimulationError
+    acro = MuJoCoLMDP(load_mjcf("acrobot"), lambda q, v: q[..., 0] * 0, sigma0=1.0)
+    x = torch.tensor([[0.3, 0.2, 0.0, 0.0], [0.3, 0.2, 1e6, -1e6]], dtype=D)
+    with pytest.raises(SimulationError, match="integration diverged"):
+        acro.step(x, torch.zeros(2, 1, dtype=D))
+    ok = acro.step(x[:1], torch.zeros(1, 1, dtype=D))        # a sane state still steps
+    assert torch.isfinite(ok).all()
