@@ -1,5 +1,6 @@
 """Theorem 8 actor-critic on a continuous LMDP, with the tilt realised by candidates
-(``problem=pendulum_lmdp``, ``problem=mujoco_lmdp`` and its tasks; MATH.md §5–7, docs/pendulum_lmdp.md).
+(``problem=pendulum_lmdp``, ``problem=mujoco_lmdp`` and its tasks; MATH.md §5–7, docs/pendulum_lmdp.md,
+docs/mujoco_lmdp.md).
 
 One iteration, read top to bottom in :meth:`CandidateActorCriticTrainer.train_step`:
 
@@ -30,6 +31,7 @@ from .. import distributed
 from ..config import value
 from ..critics import CriticBatch, build_continuous_critic
 from ..errors import ConfigError
+from ..formulation import Formulation
 from ..logger import say
 from ..exact import pendulum_lmdp as ground_truth
 from ..gradients.infinite_horizon import theorem8_gradient
@@ -50,31 +52,29 @@ class CandidateActorCriticTrainer(Trainer):
 
     def __init__(self, cfg, run_dir):
         super().__init__(cfg, run_dir)
-        self.formulation = value(cfg.formulation.name)
-        self.gamma = float(cfg.formulation.gamma) if self.formulation == "ihd" else None
-        self.gbar = self.gamma if self.formulation == "ihd" else 1.0
+        self.formulation = f = Formulation.from_config(cfg.formulation)
         self.problem = build_continuous_lmdp(cfg.problem)
         a = cfg.algo
         self.scheme, self.M = value(a.candidate_scheme), int(a.candidates)
         self.num_trajectories = (int(a.num_trajectories) if a.num_trajectories is not None
-                                 else 256 if self.formulation == "fe" else 64)
+                                 else 256 if f.first_exit else 64)
         if self.num_trajectories < 1:
             raise ConfigError(f"algo.num_trajectories must be >= 1, got {a.num_trajectories}")
         self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
         if int(a.eval_candidates) < 2:                             # ... and the final evaluation's
             raise ConfigError(f"algo.eval_candidates must be >= 2, got {a.eval_candidates}")
-        if self.formulation == "fe" and not getattr(self.problem, "has_terminal", True):
+        if f.first_exit and not getattr(self.problem, "has_terminal", True):
             raise ConfigError(f"formulation=fe on problem={self.problem.name} needs a terminal set "
                               f"(problem.terminal=FILE.py:function)")
-        if self.formulation == "fe" and bool(self.problem.is_terminal(self.problem.start)):
+        if f.first_exit and bool(self.problem.is_terminal(self.problem.start)):
             raise ConfigError("the start state is already in the first-exit target set: nothing to learn")
         # ground truth: the pendulum's discretisation; a general model has none
-        self.reference = (ground_truth.reference(self.problem, self.formulation, self.gamma)
+        self.reference = (ground_truth.reference(self.problem, f, f.gamma)
                           if hasattr(self.problem, "discretise") else None)
         torch.manual_seed(cfg.seed)                               # network initialisations
         self.policy = build_continuous_policy(cfg.policy, self.problem)
         self.params = list(self.policy.parameters())
-        self.critic = build_continuous_critic(cfg.critic, self.problem, self.formulation, self.gamma, cfg.seed)
+        self.critic = build_continuous_critic(cfg.critic, self.problem, f, cfg.seed)
         self.optimizer_name = value(a.optimizer)
         if self.optimizer_name not in ("natural", "adam"):
             raise ConfigError(f"algo.optimizer={self.optimizer_name} is not available on problem=pendulum_lmdp "
@@ -96,7 +96,7 @@ class CandidateActorCriticTrainer(Trainer):
         t0 = time.perf_counter()
         traj = sample_candidate_trajectories(
             self.problem, self.policy, self.num_trajectories, a.horizon, f, self.scheme, self.M,
-            generator(self.cfg.seed, "rollout", self.rank, iteration), burn_in=a.burn_in if f == "ih" else 0)
+            generator(self.cfg.seed, "rollout", self.rank, iteration), burn_in=f.burn_in(a.burn_in))
         rollout_s = time.perf_counter() - t0
         self.samples += traj.num_transitions
         self.env_steps += traj.num_transitions * self.M
@@ -104,9 +104,9 @@ class CandidateActorCriticTrainer(Trainer):
         reuse = self.last_step_kl <= float(self.cfg.critic.get("memory_max_kl", math.inf))
         info.update(self.critic.fit(self.critic_batch(traj), reuse=reuse))
 
-        succ, mu = traj.succ, traj.source_weights(f, self.gamma)
+        succ, mu = traj.succ, traj.source_weights(f)
         v_next = self.candidate_values(succ)
-        grads = theorem8_gradient(self.policy, succ, mu, v_next, self.gbar, self.params)
+        grads = theorem8_gradient(self.policy, succ, mu, v_next, f.gbar, self.params)
         distributed.all_reduce_mean(grads)
         info["grad_norm"] = math.sqrt(sum(float((g * g).sum()) for g in grads))
 
@@ -138,16 +138,16 @@ class CandidateActorCriticTrainer(Trainer):
 
     def critic_batch(self, traj: CandidateTrajectories) -> CriticBatch:
         """Step costs q(x_t) + KL(x_t): the candidates' expected KL, not the sampled log-ratio
-        (same mean, less variance; MATH.md §6). First exit: the terminal value is 0."""
+        (same mean, less variance; MATH.md §6). First exit: the terminal cost (the pendulum's: 0)."""
         L = traj.active.shape[1]
         stationary = (torch.arange(L) >= traj.burn_in).expand_as(traj.active)
-        term = traj.terminal_next & traj.active if self.formulation == "fe" else torch.zeros_like(traj.active)
+        term = self.formulation.exits(traj.terminal_next) & traj.active
         return CriticBatch(traj.states, traj.active, traj.cost, term, traj.exit_cost, stationary)
 
     def candidate_values(self, succ: Successors) -> torch.Tensor:
         """v(x') at every candidate, with the terminal cost (the pendulum's: 0) on first-exit arrivals."""
         v = self.critic.values(succ.next)
-        if self.formulation == "fe":
+        if self.formulation.first_exit:
             exit_value = (self.problem.terminal_value(succ.next) if hasattr(self.problem, "terminal_value")
                           else torch.zeros_like(v))
             v = torch.where(self.problem.is_terminal(succ.next), exit_value, v)
@@ -165,14 +165,14 @@ class CandidateActorCriticTrainer(Trainer):
 
     def batch_scalars(self, traj: CandidateTrajectories) -> dict[str, float]:
         """The rollouts' own estimate of J (truncated at the horizon), KL and cost per step."""
-        J, _ = batch_objective(traj, self.formulation, self.gamma)
+        J, _ = batch_objective(traj, self.formulation)
         act = traj.active
         out = {"objective": distributed.all_reduce_mean_scalar(J),
                "kl_per_step": distributed.all_reduce_mean_scalar(float(traj.kl[act].mean())),
                "state_cost_per_step": distributed.all_reduce_mean_scalar(float(traj.q[act].mean()))}
         if self.optimum is not None:
             out["relative_gap"] = self.gap(out["objective"])
-        if self.formulation == "fe":
+        if self.formulation.first_exit:
             out["exit_fraction"] = distributed.all_reduce_mean_scalar(float(traj.exited.double().mean()))
         return out
 
@@ -180,7 +180,7 @@ class CandidateActorCriticTrainer(Trainer):
     def evaluate_objective(self, num: int, seed: int, progress: str | None = None) -> dict[str, float]:
         """Monte Carlo J of the final policy on MuJoCo (see :func:`monte_carlo_objective`)."""
         a = self.cfg.algo
-        return monte_carlo_objective(self.problem, self.policy, self.formulation, self.gamma, num,
+        return monte_carlo_objective(self.problem, self.policy, self.formulation, None, num,
                                      int(a.eval_candidates), int(a.eval_kl_nodes),
                                      generator(seed, "eval", self.rank), burn_in=int(a.eval_burn_in),
                                      scheme=value(a.eval_scheme), progress=progress)
@@ -196,7 +196,7 @@ class CandidateActorCriticTrainer(Trainer):
         return {"objective": mc["objective"], "objective_stderr": mc["stderr"],
                 "optimum_discretised": self.optimum, "relative_gap": self.gap(mc["objective"]),
                 **({"optimum": None} if self.reference is None else {}),
-                "env_steps": self.env_steps * self.world_size, "formulation": self.formulation,
+                "env_steps": self.env_steps * self.world_size, "formulation": self.formulation.name,
                 "problem": self.problem.name, "candidate_scheme": self.scheme, "candidates": self.M,
                 "reference_grid": None if self.reference is None else self.reference.get("grid"),
                 "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
@@ -225,7 +225,7 @@ class CandidateActorCriticTrainer(Trainer):
         mc = self.evaluate_objective(int(eval_cfg.num_rollouts), int(eval_cfg.seed), progress="evaluation, steps")
         metrics = {"objective": mc["objective"], "objective_stderr": mc["stderr"],
                    "optimum_discretised": self.optimum, "relative_gap": self.gap(mc["objective"]),
-                   "formulation": self.formulation, **{k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
+                   "formulation": self.formulation.name, **{k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
         if not hasattr(self.problem, "discretise"):          # a general model: its rollouts against time
             from ..problems.mujoco_lmdp import plot_lmdp_rollouts
             show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
@@ -233,10 +233,10 @@ class CandidateActorCriticTrainer(Trainer):
                                                  int(self.cfg.algo.eval_candidates),
                                                  generator(int(eval_cfg.seed), "plot"), keep_candidates=False)
             metrics["figure"] = plot_lmdp_rollouts(self.problem, show, os.path.join(out_dir, "evaluation.png"),
-                                                   title=f"{self.problem.name}, {self.formulation}")
+                                                   title=f"{self.problem.name}, {self.formulation.name}")
             return metrics
         from ..problems.pendulum_lmdp_viz import animate, plot_evaluation
-        grid = ground_truth.solve_on_grid(self.problem, self.formulation, self.gamma,
+        grid = ground_truth.solve_on_grid(self.problem, self.formulation, None,
                                           *ground_truth.PLOT_GRID)
         show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
                                              self.formulation, value(self.cfg.algo.eval_scheme),
@@ -254,37 +254,36 @@ class CandidateActorCriticTrainer(Trainer):
         return metrics
 
     def plot_horizon(self) -> int:
-        return 200 if self.formulation == "fe" else 300
+        return 200 if self.formulation.first_exit else 300
 
 
 # ---------------------------------------------------------------------- helpers
-def per_run_costs(traj: CandidateTrajectories, formulation: str, gamma: float | None) -> torch.Tensor:
-    """Each rollout's realised objective: Σ γ^t c_t (IHD), Σ c_t plus the exit cost (FE), or the
-    post-burn-in average cost (IH); c_t = q(x_t) + KL(x_t)."""
-    c = traj.cost
-    L = c.shape[1]
-    if formulation == "ihd":
-        return (c * gamma ** torch.arange(L, dtype=torch.float64)).sum(1)
-    if formulation == "fe":
-        return c.sum(1) + (traj.exit_cost.sum(1) if traj.exit_cost is not None else 0.0)
-    keep = torch.arange(L) >= traj.burn_in
-    return (c * keep).sum(1) / max(1, L - traj.burn_in)
+def per_run_costs(traj: CandidateTrajectories, formulation: Formulation | str,
+                  gamma: float | None = None) -> torch.Tensor:
+    """Each rollout's realised objective (:meth:`Formulation.per_run_cost`), c_t = q(x_t) + KL(x_t),
+    first exit charging the exit cost the run paid (the pendulum's is 0)."""
+    exit_cost = None if traj.exit_cost is None else traj.exit_cost.sum(1)
+    return Formulation.of(formulation, gamma).per_run_cost(traj.cost, traj.burn_in, exit_cost)
 
 
-def batch_objective(traj: CandidateTrajectories, formulation: str, gamma: float | None) -> tuple[float, float]:
+def batch_objective(traj: CandidateTrajectories, formulation: Formulation | str,
+                    gamma: float | None = None) -> tuple[float, float]:
+    """The mean and standard error of the rollouts' realised objectives (first exit: plus the exit
+    cost), c_t = q(x_t) + KL(x_t) (:meth:`Formulation.per_run_cost`)."""
     runs = per_run_costs(traj, formulation, gamma)
     return float(runs.mean()), float(runs.std() / math.sqrt(max(1, runs.numel())))
 
 
-def evaluation_horizon(formulation: str, gamma: float | None, burn_in: int) -> int:
+def evaluation_horizon(formulation: Formulation | str, gamma: float | None, burn_in: int) -> int:
     """IHD: until γ^t < 1e-3 (the truncated tail is below 0.1 % of J); FE: 2000 steps
     (exits are counted and reported); IH: burn-in plus 1000 steps."""
-    if formulation == "ihd":
-        return int(math.ceil(math.log(1e-3) / math.log(gamma)))
-    return 2000 if formulation == "fe" else burn_in + 1000
+    form = Formulation.of(formulation, gamma)
+    if form.discounted:
+        return form.horizon_for(1e-3)
+    return 2000 if form.first_exit else burn_in + 1000
 
 
-def monte_carlo_objective(problem, policy, formulation: str, gamma: float | None, num: int,
+def monte_carlo_objective(problem, policy, formulation: Formulation | str, gamma: float | None, num: int,
                           candidates: int, kl_nodes: int, gen: torch.Generator, *,
                           burn_in: int = 200, scheme: str = "cells", progress: str | None = None) -> dict[str, float]:
     """J of the continuous tilted policy Π_θ ∝ P0 exp(−f_θ) on the real MuJoCo dynamics.
@@ -298,17 +297,18 @@ def monte_carlo_objective(problem, policy, formulation: str, gamma: float | None
     by O(1/candidates)). Returns the estimate, its standard error over rollouts, and (FE) the
     exit fraction.
     """
-    horizon = evaluation_horizon(formulation, gamma, burn_in)
+    formulation = Formulation.of(formulation, gamma)
+    horizon = evaluation_horizon(formulation, None, burn_in)
     if scheme not in ("cells", "random"):
         raise ConfigError(f"algo.eval_scheme must be cells or random, got {scheme!r}")
     traj = sample_candidate_trajectories(problem, policy, num, horizon, formulation, scheme, candidates,
-                                         gen, burn_in=burn_in if formulation == "ih" else 0,
+                                         gen, burn_in=formulation.burn_in(burn_in),
                                          keep_candidates=False, kl_nodes=kl_nodes if scheme == "random" else None,
                                          progress=progress)
-    J, se = batch_objective(traj, formulation, gamma)
+    J, se = batch_objective(traj, formulation)
     out = {"objective": J, "stderr": se, "eval_rollouts": num, "eval_horizon": horizon,
            "eval_scheme": scheme, "eval_candidates": candidates,
            "eval_kl_nodes": kl_nodes if scheme == "random" else None}
-    if formulation == "fe":
+    if formulation.first_exit:
         out["exit_fraction"] = float(traj.exited.double().mean())
     return out
