@@ -8,25 +8,31 @@ gives its open-loop optimum; compared with the cost of staying down (u = 0) it s
 swinging up pays at these settings (docs/mujoco_lmdp.md). The stochastic LMDP pays more for
 balancing (the tilt cannot cancel the noise for free), so this is evidence, not proof.
 
-    python benchmarks/lmdp_settings.py                      # cartpole and acrobot, 4 s, 8 starts
-    python benchmarks/lmdp_settings.py --tasks cartpole --sigma0 1.0 1.5 2.0
+    python benchmarks/lmdp_settings.py                      # the shipped σ0 of cartpole and acrobot, 4 s, 8 starts
+    python benchmarks/lmdp_settings.py --tasks acrobot --sigma0 0.2 0.4
+
+Rows are merged into benchmarks/results/lmdp_settings.json by (task, σ0), so explored settings stay
+beside the shipped ones.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 import time
 
 import torch
 
 sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
-from benchmarks._common import table, write_results  # noqa: E402
+from benchmarks._common import RESULTS, table, write_results  # noqa: E402
 from nmdp_torch.exact.trajopt import optimise  # noqa: E402
 from nmdp_torch.problems import lmdp_tasks  # noqa: E402
 from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP, load_mjcf  # noqa: E402
 
 STATE_COSTS = {"cartpole": lmdp_tasks.cartpole_q, "acrobot": lmdp_tasks.acrobot_q}
+SHIPPED_SIGMA0 = {"cartpole": 1.5, "acrobot": 0.4}       # conf/problem/<task>_lmdp.yaml
 
 
 def deterministic_limit(task: str, sigma0: float, seconds: float, starts: int, seed: int = 0) -> dict:
@@ -50,13 +56,22 @@ def deterministic_limit(task: str, sigma0: float, seconds: float, starts: int, s
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", nargs="+", default=["cartpole", "acrobot"])
-    ap.add_argument("--sigma0", nargs="+", type=float, default=[1.5])
+    ap.add_argument("--sigma0", nargs="+", type=float, default=None, help="default: each task's shipped σ0")
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--starts", type=int, default=8)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    rows = [deterministic_limit(t, s, args.seconds, args.starts) for t in args.tasks for s in args.sigma0]
-    print(table(rows, ["task", "sigma0", "seconds", "J_swing", "J_stay_down", "swing_pays", "final_qpos",
+    rows = [deterministic_limit(t, s, args.seconds, args.starts)
+            for t in args.tasks for s in (args.sigma0 or [SHIPPED_SIGMA0[t]])]
+    path = os.path.join(RESULTS, "lmdp_settings.json")
+    if os.path.exists(path):                  # keep earlier rows of other (task, σ0)
+        with open(path) as f:
+            seen = {(r["task"], r["sigma0"]) for r in rows}
+            rows += [r for r in json.load(f)["rows"] if (r["task"], r["sigma0"]) not in seen]
+    rows.sort(key=lambda r: (r["task"], r["sigma0"]))
+    for r in rows:
+        r["shipped"] = SHIPPED_SIGMA0.get(r["task"]) == r["sigma0"]
+    print(table(rows, ["task", "sigma0", "shipped", "seconds", "J_swing", "J_stay_down", "swing_pays", "final_qpos",
                        "max_abs_u", "distinct_optima", "wall_s"]))
     print(write_results("lmdp_settings", {"rows": rows}))
 

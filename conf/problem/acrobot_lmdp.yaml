@@ -13,7 +13,7 @@ problem:
   name: acrobot_lmdp
   model: acrobot
   q: nmdp_torch.problems.lmdp_tasks:acrobot_q
-  sigma0: 1.5
+  sigma0: 0.4
 formulation:
   gamma: 0.995
 algo:
