@@ -33,6 +33,7 @@ class CandidateTrajectories(Trajectories):
     kl: torch.Tensor | None = None              # (B, L) KL(Π(·|x_t) ‖ P0(·|x_t)) from the candidates
     terminal_next: torch.Tensor | None = None   # (B, L) x_{t+1} ∈ 𝒯 (first exit)
     exit_cost: torch.Tensor | None = None       # (B, L) terminal cost of x_{t+1} where it exits, else 0
+    log_ratio: torch.Tensor | None = None       # (B, L) log Π/P0 of the drawn candidate (MATH.md §10)
     succ: Successors | None = None
 
     @property
@@ -62,7 +63,7 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
     x = problem.initial_states(num) if start is None else start.clone()
     live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
     terminal_value = getattr(problem, "terminal_value", None)      # first-exit cost (the pendulum's is 0)
-    states, active, qs, kls, exits, exit_costs, nexts, bases = [x], [], [], [], [], [], [], []
+    states, active, qs, kls, exits, exit_costs, nexts, bases, ratios = [x], [], [], [], [], [], [], [], []
     with torch.no_grad():
         steps = range(horizon) if progress is None else show_progress(range(horizon), horizon, progress)
         for _ in steps:
@@ -73,7 +74,9 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
             kls.append(policy.kl(problem.candidates(x, "gauss_hermite", kl_nodes)) if kl_nodes
                        else succ.expect(torch.exp(log_pi), log_pi - succ.log_base))
             qs.append(problem.q(x))
-            nxt = problem.next_states(x, succ, succ.sample(log_pi, generator), scheme, M, generator)
+            pick = succ.sample(log_pi, generator)
+            ratios.append(log_pi[pick] - succ.log_base[pick])
+            nxt = problem.next_states(x, succ, pick, scheme, M, generator)
             if keep_candidates:
                 nexts.append(succ.next.reshape(num, M, -1))
                 bases.append(succ.log_base.reshape(num, M))
@@ -100,4 +103,5 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
                           source=torch.stack(states[:-1], 1)[mask])
     return CandidateTrajectories(torch.stack(states, 1), act, burn_in=burn_in,
                                  exited=~live if fe else None, q=stack(qs), kl=stack(kls),
-                                 terminal_next=stack(exits, torch.bool), exit_cost=stack(exit_costs), succ=succ)
+                                 terminal_next=stack(exits, torch.bool), exit_cost=stack(exit_costs), succ=succ,
+                                 log_ratio=stack(ratios))

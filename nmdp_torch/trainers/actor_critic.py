@@ -38,6 +38,7 @@ from ..gradients.natural import natural_direction
 from ..policies import build_tabular_policy
 from ..problems import TABULAR, build_tabular_problem
 from ..problems.successors import Successors
+from ..rollouts.certificate import tabular_certificate_metrics
 from ..rollouts.tabular import Trajectories, sample_trajectories
 from ..seeding import generator
 from .base import Trainer
@@ -309,11 +310,18 @@ class ActorCriticTrainer(Trainer):
 
     def final_metrics(self) -> dict[str, Any]:
         ev = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation)
-        return {"objective": ev.objective, "optimum": self.optimum.objective,
-                "relative_gap": self.relative_gap(ev.objective), "formulation": self.formulation.name,
-                "problem": self.problem.name, "num_states": self.problem.n,
-                "cost_type": self.problem.cost_type,
-                "optimum_attained_by_family": self.problem.cost_type == "lmdp"}
+        out = {"objective": ev.objective, "optimum": self.optimum.objective,
+               "relative_gap": self.relative_gap(ev.objective), "formulation": self.formulation.name,
+               "problem": self.problem.name, "num_states": self.problem.n,
+               "cost_type": self.problem.cost_type,
+               "optimum_attained_by_family": self.problem.cost_type == "lmdp"}
+        a = self.cfg.algo
+        if self.formulation.first_exit and self.problem.cost_type == "lmdp" and a.certificate_rollouts:
+            # Ĵ* from rollouts of the final policy, beside the exact J (MATH.md §10)
+            out.update(tabular_certificate_metrics(self.problem, self.edge_log_probs(), ev.objective,
+                                                   a.certificate_rollouts, max(a.horizon, 1000),
+                                                   generator(self.cfg.seed, "certificate")))
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def parameters(self) -> list[torch.Tensor]:

@@ -40,6 +40,7 @@ from ..policies import build_continuous_policy
 from ..problems.mujoco_lmdp import build_continuous_lmdp
 from ..problems.successors import Successors
 from ..rollouts.candidates import CandidateTrajectories, sample_candidate_trajectories
+from ..rollouts.certificate import candidate_path_costs, optimum_estimate
 from ..seeding import generator
 from .actor_critic import mean_step_kl, trust_region_step
 from .base import Trainer
@@ -199,7 +200,8 @@ class CandidateActorCriticTrainer(Trainer):
                 "env_steps": self.env_steps * self.world_size, "formulation": self.formulation.name,
                 "problem": self.problem.name, "candidate_scheme": self.scheme, "candidates": self.M,
                 "reference_grid": None if self.reference is None else self.reference.get("grid"),
-                "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
+                **mc.get("certificate", {}),     # FE: Ĵ* from the same rollouts (MATH.md §10)
+                "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr", "certificate")}}
 
     # ------------------------------------------------------------------ checkpoints
     def parameters(self) -> list[torch.Tensor]:
@@ -311,4 +313,6 @@ def monte_carlo_objective(problem, policy, formulation: Formulation | str, gamma
            "eval_kl_nodes": kl_nodes if scheme == "random" else None}
     if formulation.first_exit:
         out["exit_fraction"] = float(traj.exited.double().mean())
+        out["certificate"] = optimum_estimate(candidate_path_costs(traj), traj.exited,
+                                              cost=per_run_costs(traj, formulation)).metrics()
     return out
