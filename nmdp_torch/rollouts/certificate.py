@@ -174,7 +174,9 @@ def tabular_certificate_metrics(problem: TabularProblem, log_pi: torch.Tensor, o
 # ---------------------------------------------------------------------- continuous LMDPs
 def candidate_path_costs(traj) -> torch.Tensor:
     """S_Π of every first-exit candidate rollout (B,): Σ_t [q(x_t) + log-ratio_t] over the
-    live steps (terminal cost 0), the log-ratio as the rollout recorded it."""
+    live steps plus the exit cost paid (the pendulum's is 0), the log-ratio as the rollout
+    recorded it."""
     if traj.log_ratio is None:
         raise ValueError("these candidate trajectories carry no per-step log-ratio")
-    return ((traj.q + traj.log_ratio) * traj.active).sum(1)
+    S = ((traj.q + traj.log_ratio) * traj.active).sum(1)
+    return S if getattr(traj, "exit_cost", None) is None else S + traj.exit_cost.sum(1)
