@@ -42,8 +42,8 @@ import mujoco
 import numpy as np
 import torch
 
-from ..errors import ConfigError, SimulationError, UserError
-from .mujoco_nmdp import MuJoCoNMDP, _per_actuator, load_function, load_mjcf
+from ..errors import ConfigError, SimulationError
+from .mujoco_nmdp import MuJoCoNMDP, _per_actuator, check_user_function, load_function, load_mjcf
 from .pendulum_lmdp import SCHEMES, cell_edges, gauss_hermite, noise_cells
 from .successors import Successors
 
@@ -104,23 +104,10 @@ class MuJoCoLMDP:
     def _check_functions(self) -> None:
         """Call the user's functions on a (2, 3) batch of start states; one line if one misbehaves."""
         x = self.start.expand(2, 3, self.n).clone()
-        for what, fn, dtype in (("problem.q", self.q_fn, D), ("problem.terminal", self.terminal_fn, torch.bool),
-                                ("problem.terminal_cost", self.terminal_cost_fn, D)):
-            if fn is None:
-                continue
-            try:
-                out = fn(x[..., :self.nq], x[..., self.nq:])
-            except Exception as e:
-                raise UserError(f"{what}: calling it on (qpos, qvel) of shape (2, 3, ·) failed: "
-                                f"{type(e).__name__}: {e}".splitlines()[0]) from None
-            if not isinstance(out, torch.Tensor) or tuple(out.shape) != (2, 3):
-                shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
-                raise UserError(f"{what}: must return a tensor of the batch shape (2, 3) for inputs of "
-                                f"shape (2, 3, ·), got {shape}")
-            if dtype is torch.bool and out.dtype is not torch.bool:
-                raise UserError(f"{what}: must return a bool tensor, got {out.dtype}")
-            if dtype is D and not torch.isfinite(out.to(D)).all():
-                raise UserError(f"{what}: returned non-finite values at the start state")
+        for what, fn, boolean in (("problem.q", self.q_fn, False), ("problem.terminal", self.terminal_fn, True),
+                                  ("problem.terminal_cost", self.terminal_cost_fn, False)):
+            if fn is not None:
+                check_user_function(what, fn, (x[..., :self.nq], x[..., self.nq:]), boolean)
 
     def settings(self) -> dict:
         return {"model": self.model_name, "cost": self.cost_name, "dt": self.dt,

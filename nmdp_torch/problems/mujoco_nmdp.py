@@ -169,6 +169,27 @@ def load_function(spec: str, what: str = "problem.cost") -> Callable:
     return f
 
 
+def check_user_function(what: str, fn: Callable, args: tuple, boolean: bool = False) -> torch.Tensor:
+    """Call a user's function on start-state tensors of batch shape (2, 3): a one-line
+    :class:`UserError` if it fails, returns another shape, non-finite values, or (``boolean``)
+    not a bool tensor; else its output."""
+    names = ("qpos", "qvel", "ctrl")[:len(args)]
+    try:
+        out = fn(*args)
+    except Exception as e:
+        raise UserError(f"{what}: calling it on ({', '.join(names)}) of shape (2, 3, ·) failed: "
+                        f"{type(e).__name__}: {e}".splitlines()[0]) from None
+    if not isinstance(out, torch.Tensor) or tuple(out.shape) != (2, 3):
+        shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise UserError(f"{what}: must return a tensor of the batch shape (2, 3) for inputs of "
+                        f"shape (2, 3, ·), got {shape}")
+    if boolean and out.dtype is not torch.bool:
+        raise UserError(f"{what}: must return a bool tensor, got {out.dtype}")
+    if not boolean and not torch.isfinite(out.to(D)).all():
+        raise UserError(f"{what}: returned non-finite values at the start state")
+    return out
+
+
 # ---------------------------------------------------------------------- trajectories
 @dataclass
 class MJTrajectory:
@@ -307,19 +328,8 @@ class MuJoCoNMDP:
         u = torch.zeros(2, 3, self.m, dtype=D)
         for what, fn, args in (("problem.cost", self.cost_fn, (q, v, u)),
                                ("problem.terminal_cost", self.terminal_fn, (q, v))):
-            if fn is None:
-                continue
-            try:
-                out = fn(*args)
-            except Exception as e:
-                raise UserError(f"{what}: calling it on (qpos, qvel{', ctrl' if len(args) == 3 else ''}) "
-                                f"of shape (2, 3, ·) failed: {type(e).__name__}: {e}".splitlines()[0]) from None
-            if not isinstance(out, torch.Tensor) or tuple(out.shape) != (2, 3):
-                shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
-                raise UserError(f"{what}: must return a tensor of the batch shape (2, 3) for inputs of "
-                                f"shape (2, 3, ·), got {shape}")
-            if not torch.isfinite(out).all():
-                raise UserError(f"{what}: returned non-finite values at the start state")
+            if fn is not None:
+                check_user_function(what, fn, args)
 
     def settings(self) -> dict:
         """What the optimum depends on (a reference is matched on this)."""
