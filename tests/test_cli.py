@@ -247,7 +247,8 @@ def test_out_of_range_values_are_named_with_their_range(overrides, message):
 def test_default_configs_validate():
     from nmdp_torch.config.validate import validate
     required = {"lmdp_file": ["problem.path=x.npz"], "lds_file": ["problem.path=x.npz"],
-                "mujoco": ["problem.model=cartpole", "problem.cost=nmdp_torch.problems.tasks:cartpole_swing_up"]}
+                "mujoco": ["problem.model=cartpole", "problem.cost=nmdp_torch.problems.tasks:cartpole_swing_up"],
+                "mujoco_lmdp": ["problem.model=cartpole", "problem.q=nmdp_torch.problems.lmdp_tasks:cartpole_q"]}
     for group, option in OPTIONS:
         validate(compose(f"{group}={option}", *(required.get(option, []) if group == "problem" else [])))
 
