@@ -37,7 +37,7 @@ def cartpole_upright(qpos, qvel):
 def acrobot_q(qpos, qvel):
     """(2 + cos q1 + cos(q1 + q2)) per step: 4 hanging straight down (200 per second), 0 with both
     links upright (the tip height, shifted). Large, because the acrobot's σ0 must be small: its
-    light elbow makes the passive velocity diffusion 100× the cart-pole's at equal σ0, and with
+    light elbow makes the passive velocity diffusion ~85× the cart-pole pole's at equal σ0, and with
     σ0 small the elbow torque a swing-up needs is expensive in KL."""
     q1, q2 = qpos[..., 0], qpos[..., 1]
     return 2 + torch.cos(q1) + torch.cos(q1 + q2)
