@@ -198,3 +198,12 @@ def test_a_diverged_simulation_is_an_error_not_a_reset():
         acro.step(x, torch.zeros(2, 1, dtype=D))
     ok = acro.step(x[:1], torch.zeros(1, 1, dtype=D))        # a sane state still steps
     assert torch.isfinite(ok).all()
+
+
+def test_a_diverged_finite_horizon_step_is_an_error_too():
+    from nmdp_torch.errors import SimulationError
+    from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP
+    p = MuJoCoNMDP(load_mjcf("acrobot"), lambda q, v, u: q[..., 0] * 0, horizon=5)
+    q, v = torch.tensor([[0.3, 0.2]], dtype=D), torch.tensor([[1e6, -1e6]], dtype=D)
+    with pytest.raises(SimulationError, match="integration diverged"):
+        p.step(q, v, torch.zeros(1, 1, dtype=D))

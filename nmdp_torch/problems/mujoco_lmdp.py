@@ -38,11 +38,10 @@ import math
 import os
 from typing import Callable, Optional
 
-import mujoco
 import numpy as np
 import torch
 
-from ..errors import ConfigError, SimulationError
+from ..errors import ConfigError
 from .mujoco_nmdp import MuJoCoNMDP, _per_actuator, check_user_function, load_function, load_mjcf
 from .pendulum_lmdp import SCHEMES, cell_edges, gauss_hermite, noise_cells
 from .successors import Successors
@@ -149,30 +148,13 @@ class MuJoCoLMDP:
         shape = states.shape[:-1]
         u = noise.reshape(*shape, self.m) if noise.shape != (*shape, self.m) else noise
         x = states.reshape(-1, self.n)
-        self._unstable_count(reset=True)
-        qpos, qvel = self.sim.step(x[:, :self.nq], x[:, self.nq:], u.reshape(-1, self.m))
-        if self._unstable_count():
-            # MuJoCo resets a diverged simulation to qpos0 and warns: a wrong transition, never silent
-            raise SimulationError(
-                f"problem.model: MuJoCo's integration diverged (it reset a state to qpos0) from states with "
-                f"|qvel| up to {float(x[:, self.nq:].abs().max()):.3g}: the passive noise σ0 "
-                f"(problem.sigma0) is too large for this model's timestep, or the policy drives it to speeds "
-                f"the integrator cannot follow (try a smaller problem.dt or problem.sigma0)")
+        qpos, qvel = self.sim.step(x[:, :self.nq], x[:, self.nq:], u.reshape(-1, self.m))   # diverged: raises
         out = torch.cat([qpos, qvel], -1)
         out = torch.where(self.hinge, torch.remainder(out + math.pi, 2 * math.pi) - math.pi, out)
         return out.reshape(*shape, self.n)
 
     def initial_states(self, num: int) -> torch.Tensor:
         return self.start.expand(num, self.n).clone()
-
-    def _unstable_count(self, reset: bool = False) -> int:
-        """MuJoCo's count of 'unstable simulation' resets (mjWARN_BADQACC) in the stepping data
-        (zeroed first with ``reset``)."""
-        bad = mujoco.mjtWarning.mjWARN_BADQACC
-        if reset:
-            for d in self.sim._data:
-                d.warning[bad].number = 0
-        return sum(int(d.warning[bad].number) for d in self.sim._data)
 
     # ------------------------------------------------------------------ candidates
     def noise_nodes(self, scheme: str, M: int, num: int,
@@ -267,6 +249,7 @@ def plot_lmdp_rollouts(problem: MuJoCoLMDP, traj, path: str, title: str = "") ->
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import mujoco
 
     states = traj.states
     T = states.shape[1]

@@ -45,7 +45,7 @@ import mujoco.rollout
 import numpy as np
 import torch
 
-from ..errors import ConfigError, UserError
+from ..errors import ConfigError, SimulationError, UserError
 
 D = torch.float64
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
@@ -408,9 +408,19 @@ class MuJoCoNMDP:
     def step_inplace(self, state: np.ndarray, ctrl: np.ndarray, out: np.ndarray) -> None:
         """``state`` (k, nstate), ``ctrl`` (k, 1, m) → ``out`` (k, 1, nstate), one batched mj_step."""
         k = state.shape[0]
+        bad = mujoco.mjtWarning.mjWARN_BADQACC
+        for d in self._data:
+            d.warning[bad].number = 0
         self._pool.rollout(self.models(k), self._data, state, ctrl, skip_checks=True, nstep=1,
                            control_spec=_CTRL, initial_warmstart=None, state=out,
                            sensordata=np.empty((k, 1, 0)), chunk_size=None)
+        if any(d.warning[bad].number for d in self._data):
+            # MuJoCo resets a diverged state to qpos0 and only warns: a wrong transition, never silent
+            speed = float(np.abs(state[:, self.iv:self.iv + self.nv]).max())
+            raise SimulationError(f"problem.model: MuJoCo's integration diverged (it reset a state to qpos0) "
+                                  f"from states with |qvel| up to {speed:.3g}: the noise or the policy drives "
+                                  f"the model to speeds its timestep cannot follow (try a smaller problem.dt "
+                                  f"or less noise: problem.sigma / problem.sigma0)")
 
     def step(self, qpos: torch.Tensor, qvel: torch.Tensor, applied: torch.Tensor):
         """One MuJoCo step of a batch (k, ·) under applied inputs (k, m) -> (qpos', qvel')."""
