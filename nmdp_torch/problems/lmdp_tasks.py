@@ -12,10 +12,12 @@ import math
 
 import torch
 
+from .pendulum import wrap_angle
+
 
 def _upright_error(theta: torch.Tensor) -> torch.Tensor:
     """|θ − π| wrapped into [0, π]: 0 upright, π hanging down."""
-    return (torch.remainder(theta, 2 * math.pi) - math.pi).abs()
+    return wrap_angle(theta - math.pi).abs()
 
 
 def cartpole_q(qpos, qvel):

@@ -42,8 +42,9 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
-from .mujoco_nmdp import MuJoCoNMDP, _per_actuator, check_user_function, load_function, load_mjcf
-from .pendulum_lmdp import SCHEMES, cell_edges, gauss_hermite, noise_cells
+from .mujoco_nmdp import MuJoCoNMDP, _opt_list, _per_actuator, check_user_function, load_function, load_mjcf
+from .pendulum import wrap_angle
+from .pendulum_lmdp import SCHEMES, gauss_hermite, noise_cells, normal_in_cells
 from .successors import Successors
 
 D = torch.float64
@@ -150,7 +151,7 @@ class MuJoCoLMDP:
         x = states.reshape(-1, self.n)
         qpos, qvel = self.sim.step(x[:, :self.nq], x[:, self.nq:], u.reshape(-1, self.m))   # diverged: raises
         out = torch.cat([qpos, qvel], -1)
-        out = torch.where(self.hinge, torch.remainder(out + math.pi, 2 * math.pi) - math.pi, out)
+        out = torch.where(self.hinge, wrap_angle(out), out)
         return out.reshape(*shape, self.n)
 
     def initial_states(self, num: int) -> torch.Tensor:
@@ -201,16 +202,9 @@ class MuJoCoLMDP:
         cell of the chosen flat cell index (B,) (inverse CDF of the truncated normal, the upper
         half mirrored so that tail masses stay accurate)."""
         k = tensor_size(M, self.m, "cells")
-        edges = cell_edges(k)
         idx = torch.stack([(cells // k ** (self.m - 1 - i)) % k for i in range(self.m)], -1)   # (B, m)
-        lo, hi = edges[idx], edges[idx + 1]
-        upper = lo + hi > 0
-        a, b = torch.where(upper, -hi, lo), torch.where(upper, -lo, hi)
-        pa, pb = torch.special.ndtr(a), torch.special.ndtr(b)
         u = torch.rand(cells.shape[0], self.m, generator=generator, dtype=D)
-        z = torch.special.ndtri((pa + u * (pb - pa)).clamp(1e-300, 1 - 1e-16))
-        z = torch.where(upper, -z, z)
-        return self.step(states, z * self.noise_std)
+        return self.step(states, normal_in_cells(idx, k, u) * self.noise_std)
 
     def close(self) -> None:
         self.sim.close()
@@ -229,14 +223,8 @@ def build_continuous_lmdp(cfg):
     terminal_cost = (None if cfg.terminal_cost is None
                      else load_function(cfg.terminal_cost, "problem.terminal_cost"))
     model = load_mjcf(str(cfg.model))
-    sigma0 = cfg.sigma0
-    try:
-        sigma0 = [float(v) for v in sigma0]
-    except TypeError:
-        sigma0 = float(sigma0)
-    lists = lambda x: None if x is None else [float(v) for v in x]
-    return MuJoCoLMDP(model, q, sigma0=sigma0, terminal=terminal, terminal_cost=terminal_cost,
-                      init_qpos=lists(cfg.init_qpos), init_qvel=lists(cfg.init_qvel),
+    return MuJoCoLMDP(model, q, sigma0=_opt_list(cfg.sigma0), terminal=terminal, terminal_cost=terminal_cost,
+                      init_qpos=_opt_list(cfg.init_qpos), init_qvel=_opt_list(cfg.init_qvel),
                       vel_scale=float(cfg.vel_scale), dt=cfg.dt, nthread=int(cfg.nthread), name=str(cfg.name),
                       model_name=os.path.splitext(os.path.basename(str(cfg.model)))[0],
                       cost_name="|".join(str(s) for s in (cfg.q, cfg.terminal, cfg.terminal_cost) if s))

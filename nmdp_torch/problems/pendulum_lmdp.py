@@ -161,15 +161,8 @@ class PendulumLMDP:
                         generator: torch.Generator | None = None) -> torch.Tensor:
         """``cells`` scheme: successors (B, 2) of states (B, 2) with the noise drawn from P0
         restricted to the chosen cell (B,) of M (inverse CDF of the truncated normal)."""
-        edges = cell_edges(M)
-        lo, hi = edges[cells], edges[cells + 1]
-        upper = lo + hi > 0                   # mirror the upper half: tail masses stay accurate
-        a, b = torch.where(upper, -hi, lo), torch.where(upper, -lo, hi)
-        pa, pb = torch.special.ndtr(a), torch.special.ndtr(b)
         u = torch.rand(cells.shape[0], generator=generator, dtype=torch.float64)
-        z = torch.special.ndtri((pa + u * (pb - pa)).clamp(1e-300, 1 - 1e-16))
-        z = torch.where(upper, -z, z)
-        return self.step(states, z * self.noise_std)
+        return self.step(states, normal_in_cells(cells, M, u) * self.noise_std)
 
     # ------------------------------------------------------------------ ground truth
     def discretise(self, d_omega: float, formulation: str, omega_max: float = 9.0,
@@ -240,6 +233,19 @@ def cell_edges(M: int) -> torch.Tensor:
     e = torch.linspace(-CELL_RANGE, CELL_RANGE, M + 1, dtype=torch.float64)
     e[0], e[-1] = -math.inf, math.inf
     return e
+
+
+def normal_in_cells(cells: torch.Tensor, M: int, u: torch.Tensor) -> torch.Tensor:
+    """A standard normal draw restricted to each chosen cell of :func:`cell_edges` (``cells``, any
+    shape), by the inverse CDF at the uniforms ``u`` (same shape); the upper half mirrored so that
+    tail masses stay accurate."""
+    edges = cell_edges(M)
+    lo, hi = edges[cells], edges[cells + 1]
+    upper = lo + hi > 0
+    a, b = torch.where(upper, -hi, lo), torch.where(upper, -lo, hi)
+    pa, pb = torch.special.ndtr(a), torch.special.ndtr(b)
+    z = torch.special.ndtri((pa + u * (pb - pa)).clamp(1e-300, 1 - 1e-16))
+    return torch.where(upper, -z, z)
 
 
 @functools.lru_cache(maxsize=32)
