@@ -106,6 +106,12 @@ class PendulumLMDP:
         up = wrap_angle(states[..., 0] - math.pi).abs() < self.terminal_angle
         return up & (states[..., 1].abs() < self.terminal_speed)
 
+    has_terminal = True       # the upright target set (first exit)
+
+    def terminal_value(self, states: torch.Tensor) -> torch.Tensor:
+        """The first-exit cost of arriving in the target set: 0."""
+        return torch.zeros(states.shape[:-1], dtype=torch.float64)
+
     def features(self, states: torch.Tensor) -> torch.Tensor:
         """(cos α, sin α, ω/omega_scale) of states (..., 2): what f_θ and the critic see."""
         return features(states[..., 0], states[..., 1], self.omega_scale)

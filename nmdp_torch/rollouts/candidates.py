@@ -62,7 +62,6 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
     fe = Formulation.of(formulation).first_exit
     x = problem.initial_states(num) if start is None else start.clone()
     live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
-    terminal_value = getattr(problem, "terminal_value", None)      # first-exit cost (the pendulum's is 0)
     states, active, qs, kls, exits, exit_costs, nexts, bases, ratios = [x], [], [], [], [], [], [], [], []
     with torch.no_grad():
         steps = range(horizon) if progress is None else show_progress(range(horizon), horizon, progress)
@@ -85,7 +84,7 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
                 nxt = torch.where(live[:, None], nxt, x)
             active.append(live)
             exits.append(hit)
-            exit_costs.append(torch.where(hit, terminal_value(nxt), 0.0) if fe and terminal_value
+            exit_costs.append(torch.where(hit, problem.terminal_value(nxt), 0.0) if fe
                               else torch.zeros(num, dtype=torch.float64))
             states.append(nxt)
             x = nxt

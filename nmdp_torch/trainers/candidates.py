@@ -64,7 +64,7 @@ class CandidateActorCriticTrainer(Trainer):
         self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
         if int(a.eval_candidates) < 2:                             # ... and the final evaluation's
             raise ConfigError(f"algo.eval_candidates must be >= 2, got {a.eval_candidates}")
-        if f.first_exit and not getattr(self.problem, "has_terminal", True):
+        if f.first_exit and not self.problem.has_terminal:
             raise ConfigError(f"formulation=fe on problem={self.problem.name} needs a terminal set "
                               f"(problem.terminal=FILE.py:function)")
         if f.first_exit and bool(self.problem.is_terminal(self.problem.start)):
@@ -149,9 +149,7 @@ class CandidateActorCriticTrainer(Trainer):
         """v(x') at every candidate, with the terminal cost (the pendulum's: 0) on first-exit arrivals."""
         v = self.critic.values(succ.next)
         if self.formulation.first_exit:
-            exit_value = (self.problem.terminal_value(succ.next) if hasattr(self.problem, "terminal_value")
-                          else torch.zeros_like(v))
-            v = torch.where(self.problem.is_terminal(succ.next), exit_value, v)
+            v = torch.where(self.problem.is_terminal(succ.next), self.problem.terminal_value(succ.next), v)
         return v
 
     def fisher_subsample(self, succ: Successors, mu: torch.Tensor, iteration: int):
@@ -228,24 +226,20 @@ class CandidateActorCriticTrainer(Trainer):
         metrics = {"objective": mc["objective"], "objective_stderr": mc["stderr"],
                    "optimum_discretised": self.optimum, "relative_gap": self.gap(mc["objective"]),
                    "formulation": self.formulation.name, **{k: v for k, v in mc.items() if k not in ("objective", "stderr")}}
-        if not hasattr(self.problem, "discretise"):          # a general model: its rollouts against time
-            from ..problems.mujoco_lmdp import plot_lmdp_rollouts
-            show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
-                                                 self.formulation, value(self.cfg.algo.eval_scheme),
-                                                 int(self.cfg.algo.eval_candidates),
-                                                 generator(int(eval_cfg.seed), "plot"), keep_candidates=False)
-            metrics["figure"] = plot_lmdp_rollouts(self.problem, show, os.path.join(out_dir, "evaluation.png"),
-                                                   title=f"{self.problem.name}, {self.formulation.name}")
-            return metrics
-        from ..problems.pendulum_lmdp_viz import animate, plot_evaluation
-        grid = ground_truth.solve_on_grid(self.problem, self.formulation, None,
-                                          *ground_truth.PLOT_GRID)
         show = sample_candidate_trajectories(self.problem, self.policy, 8, self.plot_horizon(),
                                              self.formulation, value(self.cfg.algo.eval_scheme),
                                              int(self.cfg.algo.eval_candidates),
                                              generator(int(eval_cfg.seed), "plot"), keep_candidates=False)
+        png = os.path.join(out_dir, "evaluation.png")
+        if self.reference is None:          # a general model: its rollouts against time
+            from ..problems.mujoco_lmdp import plot_lmdp_rollouts
+            metrics["figure"] = plot_lmdp_rollouts(self.problem, show, png,
+                                                   title=f"{self.problem.name}, {self.formulation.name}")
+            return metrics
+        from ..problems.pendulum_lmdp_viz import animate, plot_evaluation
+        grid = ground_truth.solve_on_grid(self.problem, self.formulation, None, *ground_truth.PLOT_GRID)
         metrics["figure"] = plot_evaluation(self.problem, self.policy, self.critic, grid, show,
-                                            self.formulation, os.path.join(out_dir, "evaluation.png"))
+                                            self.formulation, png)
         if eval_cfg.get("animate", True):
             gif = os.path.join(out_dir, "pendulum_lmdp.gif")
             ok, note = animate(self.problem, show.states[0, :, 0], gif)
