@@ -386,6 +386,9 @@ def _average_cost(problem: TabularProblem, chain: _Chain, c: torch.Tensor) -> Po
         mu = np.empty(n)
         mu[k] = 1.0
         mu[keep] = system.visits(row_k[keep])
+        if not np.isfinite(mu).all():     # visits beyond the conditioning bound come back inf: say so, no NaN
+            raise NumericalError(f"average cost: the visits between returns to state {k} are beyond what "
+                                 f"float64 resolves (the chain is nearly decomposable under this policy)")
         mu /= mu.sum()
         best = int(np.argmax(mu))
         if mu[k] >= 0.1 * mu[best]:
