@@ -10,6 +10,7 @@ balancing (the tilt cannot cancel the noise for free), so this is evidence, not 
 
     python benchmarks/lmdp_settings.py                      # the shipped σ0 of cartpole and acrobot, 4 s, 8 starts
     python benchmarks/lmdp_settings.py --tasks acrobot --sigma0 0.2 0.4
+    python benchmarks/lmdp_settings.py --diffusion          # one passive step's velocity spread per task
 
 Rows are merged into benchmarks/results/lmdp_settings.json by (task, σ0), so explored settings stay
 beside the shipped ones.
@@ -53,14 +54,31 @@ def deterministic_limit(task: str, sigma0: float, seconds: float, starts: int, s
             "distinct_optima": ref.get("distinct_optima"), "wall_s": time.perf_counter() - t0}
 
 
+def passive_diffusion(task: str, sigma0: float = 1.0, draws: int = 20000) -> dict:
+    """Standard deviation of each velocity after one passive step from rest at ``sigma0``: how
+    violently P0 shakes the model (docs/mujoco_lmdp.md compares the tasks by it)."""
+    from nmdp_torch.problems.mujoco_lmdp import MuJoCoLMDP
+    p = MuJoCoLMDP(load_mjcf(task), lambda q, v: q[..., 0] * 0, sigma0=sigma0, dt=0.05 if task == "pendulum" else None)
+    eps, _ = p.noise_nodes("random", 1, draws, torch.Generator().manual_seed(0))
+    nxt = p.step(p.initial_states(draws), eps[:, 0])
+    return {"task": task, "sigma0": sigma0, "dt": p.dt,
+            "qvel_std_per_step": [round(float(x), 3) for x in nxt[:, p.nq:].std(0)]}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", nargs="+", default=["cartpole", "acrobot"])
     ap.add_argument("--sigma0", nargs="+", type=float, default=None, help="default: each task's shipped σ0")
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--starts", type=int, default=8)
+    ap.add_argument("--diffusion", action="store_true", help="only the passive one-step velocity spread per task")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.diffusion:
+        rows = [passive_diffusion(t) for t in ("pendulum", "cartpole", "acrobot")]
+        print(table(rows, ["task", "sigma0", "dt", "qvel_std_per_step"]))
+        print(write_results("lmdp_diffusion", {"rows": rows}))
+        return
     rows = [deterministic_limit(t, s, args.seconds, args.starts)
             for t in args.tasks for s in (args.sigma0 or [SHIPPED_SIGMA0[t]])]
     path = os.path.join(RESULTS, "lmdp_settings.json")
