@@ -146,10 +146,17 @@ def _sweep(problem, formulation, gamma, tol) -> "Solution":
     formulation = Formulation.of(formulation, gamma)
     g = formulation.gbar
     # cheapest-path costs to the exits (IHD, IH: to the cheapest states) order the sweeps
-    targets = problem.terminal.numpy() if formulation.first_exit else (problem.q == problem.q.min()).numpy()
-    path = _path_value(problem, targets).numpy()
+    if formulation.first_exit:
+        targets = problem.terminal.numpy()
+    else:   # the states whose stay is cheapest, where the average-cost sweeps pin v = 0
+        from .sweeping import stay_cost
+        stay = stay_cost(problem.indptr.numpy(), problem.indices.numpy(), problem.log_p0.numpy(), problem.q.numpy())
+        targets = stay == stay.min()
+    path, hops = _path_value(problem, targets, with_hops=True)
+    path = path.numpy()
     v0 = problem.q.numpy() if formulation.discounted else path
-    v, rho, sweeps, newton_steps = sweep_solve(problem, formulation, gamma, v0, tol=tol, rank=path)
+    v, rho, sweeps, newton_steps, marched = sweep_solve(problem, formulation, gamma, v0, tol=tol, rank=path,
+                                                        depth=hops)
     vt = torch.from_numpy(v)
     res = bellman_residual(problem, vt, formulation, gamma, rho if formulation.average_cost else None).abs().max().item() \
         if np.all(np.isfinite(v)) else math.inf
@@ -162,7 +169,7 @@ def _sweep(problem, formulation, gamma, tol) -> "Solution":
     else:
         objective = float(problem.mu0 @ vt)
     return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=res, iterations=sweeps,
-                    method=f"sweep+newton({newton_steps})" if newton_steps else "sweep",
+                    method=("march+" if marched else "") + (f"sweep+newton({newton_steps})" if newton_steps else "sweep"),
                     rho=objective if formulation.average_cost else None)
 
 
@@ -316,14 +323,15 @@ def _passive_value(problem, formulation, gamma) -> torch.Tensor:
     return evaluate_policy(problem, problem.log_p0, formulation, gamma).v
 
 
-def _path_value(problem: TabularProblem, targets: np.ndarray) -> torch.Tensor:
+def _path_value(problem: TabularProblem, targets: np.ndarray, with_hops: bool = False):
     """A starting point for Newton where z underflows: the cost of the cheapest deterministic
     path to ``targets``, each step x -> x' costing q(x) − log P0(x'|x) (the LMDP cost of moving
     there with certainty, an upper bound on v*). Dijkstra on the reversed graph; needs q ≥ 0,
-    else the passive value is used."""
+    else the passive value is used. ``with_hops``: also the largest number of steps from a
+    state that reaches the targets to the nearest target (0 where q < 0)."""
     q = problem.q.numpy()
     if q.min() < 0:
-        return problem.q.clone()
+        return (problem.q.clone(), 0) if with_hops else problem.q.clone()
     P = problem.scipy_P0().tocoo()
     n = problem.n
     w = q[P.row] - np.log(P.data) + 1e-300   # csgraph treats 0 weights as missing edges
@@ -335,7 +343,11 @@ def _path_value(problem: TabularProblem, targets: np.ndarray) -> torch.Tensor:
     G = sp.csr_matrix((data, (rows, cols)), shape=(n + 1, n + 1))
     d = csgraph.dijkstra(G, directed=True, indices=n)[:n]
     v = np.where(targets, q, d)
-    return torch.from_numpy(np.where(np.isfinite(v), v, q.max() * n))
+    path = torch.from_numpy(np.where(np.isfinite(v), v, q.max() * n))
+    if not with_hops:
+        return path
+    from .sweeping import tree_depth
+    return path, tree_depth(*csgraph.breadth_first_order(G, n, directed=True, return_predecessors=True))
 
 
 def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution:
@@ -442,6 +454,8 @@ def solve_by_iteration(problem: TabularProblem, formulation: Formulation | str, 
     else:
         res = r
     vt = torch.from_numpy(v)
+    if np.all(np.isfinite(v)):   # report the residual of the v returned, not of the one before it
+        res = bellman_residual(problem, vt, formulation, gamma, rho if formulation.average_cost else None).abs().max().item()
     log_pi = tilted_log_pi(problem, g * vt)
     objective = rho if formulation.average_cost else float(problem.mu0 @ vt)
     return Solution(v=vt, tilt=g * vt, objective=objective, log_pi=log_pi, residual=float(res),

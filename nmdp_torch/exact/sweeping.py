@@ -27,42 +27,130 @@ from ..formulation import Formulation
 
 
 @njit(cache=True)
+def _update(i, indptr, indices, log_p0, q, v, g, rho):   # pragma: no cover (compiled)
+    """State i's log-space Bellman update from its successors' current values."""
+    m = -math.inf
+    self_lp = -math.inf
+    for e in range(indptr[i], indptr[i + 1]):
+        j = indices[e]
+        if j == i and g == 1.0:
+            self_lp = log_p0[e]
+            continue
+        a = log_p0[e] - g * v[j]
+        if a > m:
+            m = a
+    s = 0.0
+    for e in range(indptr[i], indptr[i + 1]):
+        j = indices[e]
+        if j == i and g == 1.0:
+            continue
+        s += math.exp(log_p0[e] - g * v[j] - m)
+    c = q[i] - rho
+    if g == 1.0 and self_lp > -math.inf:
+        stay = math.exp(self_lp - c)
+        if stay >= 1.0 or s == 0.0:     # staying is free: this update cannot be solved locally
+            return c - (m + math.log(s)) if s > 0.0 else v[i]
+        return c - (m + math.log(s)) + math.log1p(-stay)
+    return c - (m + math.log(s))
+
+
+@njit(cache=True)
 def _sweep(order, indptr, indices, log_p0, q, v, g, rho, fixed):   # pragma: no cover (compiled)
     biggest = 0.0
     for k in range(order.size):
         i = order[k]
         if fixed[i]:
             continue
-        m = -math.inf
-        self_lp = -math.inf
-        for e in range(indptr[i], indptr[i + 1]):
-            j = indices[e]
-            if j == i and g == 1.0:
-                self_lp = log_p0[e]
-                continue
-            a = log_p0[e] - g * v[j]
-            if a > m:
-                m = a
-        s = 0.0
-        for e in range(indptr[i], indptr[i + 1]):
-            j = indices[e]
-            if j == i and g == 1.0:
-                continue
-            s += math.exp(log_p0[e] - g * v[j] - m)
-        c = q[i] - rho
-        if g == 1.0 and self_lp > -math.inf:
-            stay = math.exp(self_lp - c)
-            if stay >= 1.0 or s == 0.0:     # staying is free: this update cannot be solved locally
-                new = c - (m + math.log(s)) if s > 0.0 else v[i]
-            else:
-                new = c - (m + math.log(s)) + math.log1p(-stay)
-        else:
-            new = c - (m + math.log(s))
+        new = _update(i, indptr, indices, log_p0, q, v, g, rho)
         d = abs(new - v[i])
         if d > biggest:
             biggest = d
         v[i] = new
     return biggest
+
+
+@njit(cache=True)
+def _ref_rho(indptr, indices, log_p0, q, v, ref):   # pragma: no cover (compiled)
+    """Average cost: with v(ref) = 0, ref's own Bellman equation gives ρ."""
+    m = -math.inf
+    for e in range(indptr[ref], indptr[ref + 1]):
+        a = log_p0[e] - v[indices[e]]
+        if a > m:
+            m = a
+    s = 0.0
+    for e in range(indptr[ref], indptr[ref + 1]):
+        s += math.exp(log_p0[e] - v[indices[e]] - m)
+    return q[ref] - (m + math.log(s))
+
+
+@njit(cache=True)
+def _march(indptr, indices, log_p0, q, v, g, fixed, ref, tol, width, max_updates, patience):   # pragma: no cover
+    """Sweeps over a window of ``width`` consecutive states (in rank order) that slides up the
+    ranking as its leading states settle; the window doubles when it stops moving. Returns
+    (ρ, state updates, whether the window reached the last state)."""
+    n = q.size
+    lo, stuck, updates, rho = 0, 0, 0, 0.0
+    while lo < n:
+        if width >= n or updates > max_updates:
+            return rho, updates, False
+        hi = min(n, lo + width)
+        if ref >= 0:
+            rho = _ref_rho(indptr, indices, log_p0, q, v, ref)
+        for i in range(lo, hi):
+            if not fixed[i]:
+                v[i] = _update(i, indptr, indices, log_p0, q, v, g, rho)
+        if ref >= 0:
+            rho = _ref_rho(indptr, indices, log_p0, q, v, ref)
+        settled = hi         # the first state, from lo, that still moved in the backward pass
+        for i in range(hi - 1, lo - 1, -1):
+            if fixed[i]:
+                continue
+            new = _update(i, indptr, indices, log_p0, q, v, g, rho)
+            if not abs(new - v[i]) <= tol * max(1.0, abs(new)):   # also catches nan
+                settled = i
+            v[i] = new
+        updates += 2 * (hi - lo)
+        if settled > lo:
+            lo, stuck = settled, 0
+        else:
+            stuck += 1
+            if stuck >= patience:
+                width, stuck = 2 * width, 0
+    return rho, updates, True
+
+
+@njit(cache=True)
+def _tree_levels(order, pred):   # pragma: no cover (compiled)
+    level = np.zeros(pred.size, dtype=np.int64)
+    for k in range(1, order.size):       # parents come before children in breadth-first order
+        i = order[k]
+        level[i] = level[pred[i]] + 1
+    return level
+
+
+def tree_depth(order: np.ndarray, pred: np.ndarray) -> int:
+    """The depth of a breadth-first tree (``scipy.sparse.csgraph.breadth_first_order``'s
+    order and predecessors) grown from a super-source joined to the targets: the largest
+    number of steps from a state to its nearest target."""
+    if order.size <= 1:
+        return 0
+    return int(_tree_levels(order.astype(np.int64), pred.astype(np.int64)).max()) - 1
+
+
+def stay_cost(indptr, indices, log_p0, q) -> np.ndarray:
+    """Average cost: q(x) − log P0(x|x), the average cost of the policy that stays at x forever
+    (+inf without a self-loop; q where no state has one). Its minimiser pins the differential
+    values: ρ* is at most its minimum, and a state whose stay is nearly as cheap as ρ* is one
+    the optimal chain dwells in, so that pinning it keeps the iteration's ρ from running
+    above that bound (where the cheapest state by q does not, the sweeps stalled at residual
+    ~1 on rings with q ∈ (1, 10))."""
+    row = np.repeat(np.arange(q.size), np.diff(indptr))
+    loop = indices == row
+    if not loop.any():
+        return q
+    cost = np.full(q.size, np.inf)
+    cost[row[loop]] = q[row[loop]] - log_p0[loop]
+    return cost
 
 
 def _renumbered(problem, rank: np.ndarray):
@@ -81,19 +169,35 @@ def _renumbered(problem, rank: np.ndarray):
     return perm, inv, new_ptr, inv[problem.indices.numpy()[edges]], problem.log_p0.numpy()[edges]
 
 
+# Marching (docs/MATH.md §2b): where the exits (IH: the cheapest states) lie many hops deep,
+# the sweeps' information travels a bounded number of hops per sweep wherever the policy is
+# diffusive (measured, IH on a 10⁶-state open grid: ~7 cells per sweep, 1084 full sweeps),
+# and the states behind that front have settled. A window that follows the front updates only
+# the states that still move: 90 state updates per state there instead of 1084.
+MARCH_MIN_DEPTH = 100       # march only where the targets are at least this many hops deep
+MARCH_WIDTH_LEVELS = 30     # first window: about this many hop levels' worth of states
+MARCH_PATIENCE = 10         # double sweeps without progress before the window doubles
+MARCH_BUDGET = 150          # state updates per state before the march gives up to full sweeps
+MARCH_TOL = 0.01            # the window settles states to this fraction of the final tolerance
+
 NEWTON_SWITCH = 1e-6   # IH: Newton takes over once a double sweep changes v by less than this (relative)
 NEWTON_AFTER = 60      # ... or after this many double sweeps
 
 
 def sweep_solve(problem, formulation, gamma: float | None, v0: np.ndarray, *, tol: float = 1e-12,
-                max_sweeps: int = 20000, rank: np.ndarray | None = None, newton_after: int | None = None):
+                max_sweeps: int = 20000, rank: np.ndarray | None = None, newton_after: int | None = None,
+                depth: int = 0):
     """Symmetric ordered Gauss–Seidel value iteration from ``v0``: states renumbered by
     ``rank`` (default: v0; a proxy for v* such as the cheapest-path cost), swept forward
     (downhill information travels outward in one sweep) and backward in turn, Anderson-
     accelerated for IHD. Returns (v, ρ, sweeps, Newton steps); stops when a double sweep changes no value
     by more than ``tol`` × max(1, max|v|). IH hands over to Newton steps
     (:class:`_AverageCostNewton`) after at most ``newton_after`` double sweeps (default
-    ``NEWTON_AFTER``; 0: from v0 itself)."""
+    ``NEWTON_AFTER``; 0: from v0 itself). First exit and average cost first *march*
+    (:func:`_march`) where ``depth``, the number of hops from the farthest state to the
+    targets that ``rank`` measures distance to, is at least ``MARCH_MIN_DEPTH``; the full
+    sweeps then start from the marched values. The sweep count returned counts a march's
+    state updates as sweeps' worth (updates / n)."""
     formulation = Formulation.of(formulation, gamma)
     g = formulation.gbar
     perm, inv, indptr, indices, log_p0 = _renumbered(problem, np.asarray(v0 if rank is None else rank))
@@ -103,19 +207,26 @@ def sweep_solve(problem, formulation, gamma: float | None, v0: np.ndarray, *, to
     v = np.array(v0, dtype=np.float64)[perm]
     v[fixed] = q[fixed]
     rho = 0.0
-    ref = int(np.argmin(q)) if formulation.average_cost else -1
+    ref = int(np.argmin(stay_cost(indptr, indices, log_p0, q))) if formulation.average_cost else -1
     if ref >= 0:
         fixed[ref] = True
         v -= v[ref]
     forward = np.arange(problem.n)
     backward = forward[::-1].copy()
+    marched = 0
+    if depth >= MARCH_MIN_DEPTH and not formulation.discounted:
+        width = max(64, int(MARCH_WIDTH_LEVELS * problem.n / depth))
+        w = v.copy()
+        # settle each state well below tol, so that the full sweeps after it have little to do
+        _, updates, _ = _march(indptr, indices, log_p0, q, w, g, fixed, ref, MARCH_TOL * tol, width,
+                               MARCH_BUDGET * problem.n, MARCH_PATIENCE)
+        marched = -(-updates // problem.n)
+        if np.all(np.isfinite(w)):   # else the full sweeps start from v0 as before
+            v = w
 
     def ref_rho(v):
         # relative value iteration: v(ref) stays 0 and its own Bellman equation gives ρ
-        s, e = indptr[ref], indptr[ref + 1]
-        a = log_p0[s:e] - v[indices[s:e]]
-        m = a.max()
-        return q[ref] - (m + math.log(np.exp(a - m).sum()))
+        return _ref_rho(indptr, indices, log_p0, q, v, ref)
 
     def double_sweep(v):
         """One forward and one backward sweep from v (a copy): the fixed-point map."""
@@ -144,7 +255,7 @@ def sweep_solve(problem, formulation, gamma: float | None, v0: np.ndarray, *, to
             polished, rho_n, ok, newton_steps = newton.polish(v, tol)
             newton = None
             if ok:
-                v, rho, sweeps = polished, rho_n, 2 * (it - 1)
+                v, rho, sweeps = polished, rho_n, marched + 2 * (it - 1)
                 break
             v = polished
             continue
@@ -153,10 +264,10 @@ def sweep_solve(problem, formulation, gamma: float | None, v0: np.ndarray, *, to
         size = float(np.abs(f).max())
         if not np.isfinite(size):    # diverged: hand back what it had, marked as such
             v[:] = np.nan
-            sweeps = 2 * it
+            sweeps = marched + 2 * it
             break
         if size <= tol * max(1.0, float(np.abs(gv).max())):
-            v, sweeps = gv, 2 * it
+            v, sweeps = gv, marched + 2 * it
             break
         if size > best * 0.999 and dF:    # no progress: forget the history
             dF.clear(), dG.clear()
@@ -175,7 +286,7 @@ def sweep_solve(problem, formulation, gamma: float | None, v0: np.ndarray, *, to
             v = gv
     out = np.empty_like(v)
     out[perm] = v
-    return out, rho, sweeps, newton_steps
+    return out, rho, sweeps, newton_steps, marched
 
 
 class _AverageCostNewton:
