@@ -85,7 +85,9 @@ def main() -> None:
     torch.set_num_threads(1)
     config.register()
     with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
-        cfg = compose("train", overrides=["problem=pendulum", "progress=false",
+        # the (α, ω) RBF policy: the estimators below call PendulumProblem's rollout and
+        # policy.command(α, ω, t) directly
+        cfg = compose("train", overrides=["problem=pendulum", "policy=rbf", "progress=false",
                                           f"algo.iterations={args.train_iterations}"])
     trainer = build_trainer(cfg, "/tmp/variance-bench")
     sigma = float(cfg.problem.sigma)
@@ -99,14 +101,15 @@ def main() -> None:
     head = f"{'θ':>24s} {'weighting':>32s} {'f':>5s} {'var NMDP':>10s} {'var REINF':>10s} {'ratio':>7s} {'mean gap/SE':>11s}"
     print(head)
     print("-" * len(head))
+    policy = getattr(trainer.policy, "inner", trainer.policy)   # the (α, ω) policy, sharing θ
     for where, theta in thetas.items():
         with torch.no_grad():
-            trainer.policy.theta.copy_(theta)
+            policy.theta.copy_(theta)
         for wname, w in weightings.items():
-            G_n = estimates(trainer.policy, sigma, None, args.batches, args.rollouts, w, seed=1)
+            G_n = estimates(policy, sigma, None, args.batches, args.rollouts, w, seed=1)
             var_n = trace_var(G_n)
             for f in args.fractions:
-                G_r = estimates(trainer.policy, sigma, f, args.batches, args.rollouts, w, seed=2)
+                G_r = estimates(policy, sigma, f, args.batches, args.rollouts, w, seed=2)
                 var_r = trace_var(G_r)
                 diff = G_r.mean(0) - G_n.mean(0)
                 se = math.sqrt((var_r + var_n) / args.batches / diff.numel())
