@@ -43,6 +43,8 @@ from .linalg import SingularSystemError, SparseSystem
 GTH_MAX_N = 2500          # dense GTH fallback up to this many unknowns (~5 s)
 MAX_JUMPS = 1e10          # expected jumps to exit above which the sparse solve is not trusted
 VERIFY_TOL = 1e-10        # componentwise backward error a solve must reach
+FORWARD_TOL = 1e-8        # relative forward-error bound a value must meet, else the LU, else +inf
+WELL_CONDITIONED = 1e4    # expected jumps below which an LU answer needs no forward-error check
 
 
 class NumericalError(RuntimeError):
@@ -295,9 +297,47 @@ class _ExitSystem:
                 xk = self._solve(bk, transpose=False)
             else:
                 raise NumericalError("a policy-evaluation solve returned values below their one-step cost")
+        if self._gth is None and np.all(b >= 0):
+            xk = self._forward_checked(bk, xk)
         x = np.full(self.m, np.inf)
         x[self.keep] = np.where(self.bad, np.inf, xk)
         return x
+
+    def _forward_bound(self, bk: np.ndarray, xk: np.ndarray) -> np.ndarray:
+        """|x − x*| ≤ A⁻¹|b̂ − A x| componentwise (A = I − γP̂ is an M-matrix: A⁻¹ ≥ 0), the
+        bound evaluated by one more solve; +inf where the residual is not finite."""
+        with np.errstate(all="ignore"):
+            r = np.abs(bk - self.A @ np.where(self.bad, 0.0, xk))
+        r[self.bad] = 0.0
+        if not np.all(np.isfinite(r)):
+            return np.where(np.isfinite(r), 0.0, np.inf)
+        try:
+            return np.abs(self.sparse.solve(r))
+        except SingularSystemError:
+            return np.full_like(r, np.inf)
+
+    def _forward_checked(self, bk: np.ndarray, xk: np.ndarray) -> np.ndarray:
+        """A small componentwise backward error does not make x accurate where the system is
+        nearly singular: the rows of a nearly closed pocket carry residuals of order ε·x_pocket,
+        and A⁻¹ carries them to every state that can fall into the pocket (measured: an
+        AMG answer of 92 where the truth is beyond 10⁹). Where the forward-error bound exceeds
+        ``FORWARD_TOL``·x, the LU re-solves; where it still does, those states get +inf, an
+        upper bound, never a value below the true one."""
+        if self.sparse.last_backend == "direct" and xk.size and \
+                float(np.max(xk[~self.bad], initial=0.0)) <= WELL_CONDITIONED * max(float(bk.min()), 1e-300):
+            return xk         # LU refined to rounding and at most 10⁴ jumps: accurate to ~1e-12
+        bound = self._forward_bound(bk, xk)
+        loose = ~self.bad & ~(bound <= FORWARD_TOL * np.abs(xk))
+        if loose.any() and self.sparse.last_backend != "direct":
+            self.sparse = SparseSystem(self.A, method="direct")
+            self._trusted, self.bad[:], self.method = None, False, "sparse"
+            xk = self._solve(bk, transpose=False)
+            bound = self._forward_bound(bk, xk)
+            loose = ~self.bad & ~(bound <= FORWARD_TOL * np.abs(xk))
+        if loose.any():
+            self.bad |= loose
+            self.method = "sparse+inf"
+        return xk
 
     def visits(self, source: np.ndarray) -> np.ndarray:
         """m = s + γ m Π_UU: expected (discounted) visits before exit, from the source s."""
