@@ -235,6 +235,8 @@ def test_every_numeric_schema_field_has_a_range():
     (["critic.lam=1.5"], "critic.lam=1.5: must be in [0, 1]"),
     (["formulation.gamma=nan"], "formulation.gamma=nan: must be finite"),
     (["problem=pendulum", "algo.ls_factor=1"], "algo.ls_factor=1.0: must be > 1"),
+    (["formulation=ih", "algo.horizon=40", "algo.burn_in=50"], "algo.burn_in=50 must be < algo.horizon=40"),
+    (["problem=pendulum_lmdp", "formulation=ih", "algo.horizon=100"], "algo.burn_in=100 must be < algo.horizon=100"),
 ])
 def test_out_of_range_values_are_named_with_their_range(overrides, message):
     from nmdp_torch.config.validate import validate

@@ -150,5 +150,10 @@ def _combinations(cfg: DictConfig) -> None:
             raise ConfigError(f"problem.num_terminal={p.num_terminal}: must be in [1, problem.n − 1 = {p.n - 1}]")
         if p.cost_low > p.cost_high:
             raise ConfigError(f"problem.cost_low={p.cost_low} must be <= problem.cost_high={p.cost_high}")
+    a, f = cfg.get("algo"), cfg.get("formulation")
+    if a is not None and f is not None and str(getattr(f.get("name"), "value", f.get("name"))) == "ih" \
+            and a.get("burn_in") is not None and a.get("horizon") is not None and a.burn_in >= a.horizon:
+        raise ConfigError(f"algo.burn_in={a.burn_in} must be < algo.horizon={a.horizon}: average cost "
+                          "(formulation=ih) averages the steps after the burn-in")
     if p.name == "lds_ring" and p.actuated_every > p.n:
         raise ConfigError(f"problem.actuated_every={p.actuated_every}: must be in [1, problem.n = {p.n}]")
