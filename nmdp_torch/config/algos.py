@@ -176,6 +176,12 @@ class CandidateScheme(StrEnum):
     cells = "cells"                   # M equal noise cells, the noise redrawn inside the chosen one
 
 
+class NetworkDtype(StrEnum):
+    float64 = "float64"               # the reference precision (every estimator test)
+    float32 = "float32"               # f_θ and the critic's network (~2× faster on a CPU); softmax,
+                                      # weights, KL, returns and the covariance stay float64
+
+
 class EvalScheme(StrEnum):
     cells = "cells"                   # exact cell-wise tilt, its exact KL (unbiased for that policy)
     random = "random"                 # SIR on M P0 draws (biased high, O(1/M)), KL by Gauss–Hermite
@@ -207,6 +213,9 @@ class CandidateActorCriticConfig:
     eval_candidates: int = 128     # ... noise cells (cells) or P0 draws (random) per step
     eval_kl_nodes: int = 32        # ... random only: KL(Π‖P0) per step by this many Gauss–Hermite nodes
     eval_burn_in: int = 200        # ... IH: steps discarded before averaging
+    network_dtype: NetworkDtype = NetworkDtype.float64  # f_θ's and the TD critic's networks
+    chunk: int = 32768             # candidates per network pass in the gradient and critic values
+                                   # (bounded activations: cache-friendly, less memory; same result)
 
 
 SCHEMAS = {

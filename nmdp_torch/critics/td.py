@@ -8,6 +8,10 @@ pass) and regresses v_ψ(x_t) on them:
 
 IH subtracts the batch average cost ρ and fixes the constant so that the visited states
 average to zero. Gradients are averaged across ``torchrun`` workers.
+
+Speed: the network may run in float32 (:meth:`TDCritic.cast`; targets, returns and values
+stay float64), and ``warm_epochs`` passes replace ``epochs`` on every fit after the first:
+the network already holds the previous policy's value, which moved little (a warm start).
 """
 
 from __future__ import annotations
@@ -25,59 +29,87 @@ from .base import Critic, CriticBatch
 class TDCritic(Critic):
     def __init__(self, net: nn.Module, featurize: Callable[[torch.Tensor], torch.Tensor],
                  formulation, gamma: float | None = None, lam: float = 0.9, lr: float = 3e-3,
-                 epochs: int = 20, minibatch: int = 4096, generator: torch.Generator | None = None):
+                 epochs: int = 20, minibatch: int = 4096, generator: torch.Generator | None = None,
+                 warm_epochs: int | None = None):
         super().__init__(formulation, gamma)
         self.net, self.featurize = net, featurize
         self.lam, self.epochs, self.minibatch = float(lam), int(epochs), int(minibatch)
+        self.warm_epochs = self.epochs if warm_epochs is None else int(warm_epochs)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=lr)
         self.offset = 0.0
         self.generator = generator
+        self.fits = 0                 # fits so far: the first is cold (``epochs``), later ones warm
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.net.parameters()).dtype
+
+    def cast(self, dtype: torch.dtype) -> "TDCritic":
+        """Run the network in ``dtype`` (float32: about twice as fast on a CPU); before the first fit."""
+        if self.fits:
+            raise RuntimeError("TDCritic.cast() must come before the first fit (Adam's moments would mix dtypes)")
+        self.net.to(dtype)
+        return self
 
     def _v(self, states: torch.Tensor) -> torch.Tensor:
-        return self.net(self.featurize(states)).squeeze(-1)
+        return self._v_features(self.featurize(states))
+
+    def _v_features(self, feats: torch.Tensor) -> torch.Tensor:
+        return self.net(feats.to(self.dtype)).squeeze(-1)
 
     def values(self, states: torch.Tensor) -> torch.Tensor:
+        """v at ``states`` in float64 (whatever the network's dtype)."""
         with torch.no_grad():
-            return self._v(states) - self.offset
+            return self._v(states).to(torch.float64) - self.offset
 
     @torch.no_grad()
-    def lambda_returns(self, batch: CriticBatch) -> torch.Tensor:
+    def lambda_returns(self, batch: CriticBatch, v_next: torch.Tensor | None = None) -> torch.Tensor:
+        """λ-returns (B, L) in float64; ``v_next`` (B, L): v(x_{t+1}) if already computed."""
         g, lam = self.gbar, self.lam
-        v_next = self._v(batch.states[:, 1:])
-        v_next = torch.where(batch.terminal_next, batch.terminal_value, v_next)
+        if v_next is None:
+            v_next = self._v(batch.states[:, 1:])
+        v_next = torch.where(batch.terminal_next, batch.terminal_value, v_next.to(torch.float64))
         B, L = batch.active.shape
-        G = torch.zeros(B, L, dtype=v_next.dtype)
+        # G_t = a_t + b_t G_{t+1}: exits take the terminal value (b_t = 0), live steps bootstrap
+        # with (1 − λ) v(x_{t+1}) + λ G_{t+1}; one fused step per t on contiguous rows (L, B).
+        term = batch.terminal_next
+        a = (batch.cost - self.rho + g * torch.where(term, v_next, (1 - lam) * v_next)).T.contiguous()
+        b = ((~term).to(a.dtype) * (g * lam)).T.contiguous()
+        G = torch.empty(L, B, dtype=a.dtype)
         nxt = v_next[:, -1] if L else None
-        for t in reversed(range(L)):
-            # G_{t+1} is only used where x_{t+1} is live: exits take the terminal value.
-            boot = torch.where(batch.terminal_next[:, t], v_next[:, t], (1 - lam) * v_next[:, t] + lam * nxt)
-            G[:, t] = batch.cost[:, t] - self.rho + g * boot
-            nxt = G[:, t]  # rows inactive at t come after an exit: masked out of the loss
-        return G
+        for t in range(L - 1, -1, -1):
+            nxt = G[t] = torch.addcmul(a[t], b[t], nxt)   # rows inactive at t: masked out of the loss
+        return G.T
 
     def fit(self, batch: CriticBatch, reuse: bool = True) -> dict[str, float]:
         if self.formulation.average_cost:
             self.rho = self.average_cost(batch)
         mask = batch.active
-        x = batch.states[:, :-1][mask]
+        B, L = mask.shape
+        # features of x_0..x_L once per fit, in the network's dtype (the states do not change)
+        feats = self.featurize(batch.states).to(self.dtype)
+        x = feats[:, :-1][mask]
         # The same number of minibatches on every torchrun worker (their collectives must pair up).
         n_max = torch.tensor([float(x.shape[0])])
         distributed.all_reduce_max([n_max])
         num_batches = max(1, math.ceil(float(n_max) / self.minibatch))
         total = 0.0
-        for _ in range(self.epochs):
-            target = self.lambda_returns(batch)[mask]
+        for _ in range(self.epochs if self.fits == 0 else self.warm_epochs):
+            with torch.no_grad():
+                v_next = self._v_features(feats[:, 1:])
+            target = self.lambda_returns(batch, v_next)[mask].to(self.dtype)
             perm = torch.randperm(x.shape[0], generator=self.generator)
             total = 0.0
             for idx in torch.tensor_split(perm, num_batches):
                 if idx.numel() == 0:
                     idx = perm[:1]
-                loss = ((self._v(x[idx]) - target[idx]) ** 2).mean()
+                loss = ((self._v_features(x[idx]) - target[idx]) ** 2).mean()
                 self.opt.zero_grad()
                 loss.backward()
                 distributed.all_reduce_mean([p.grad for p in self.net.parameters() if p.grad is not None])
                 self.opt.step()
                 total += float(loss.detach()) * idx.numel()
+        self.fits += 1
         if self.formulation.average_cost:
             visited = batch.states[:, :-1][batch.stationary & batch.active]
             with torch.no_grad():
@@ -91,7 +123,7 @@ class TDCritic(Critic):
 
     def state_dict(self) -> dict:
         state = {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
-                 "offset": self.offset, "rho": self.rho}
+                 "offset": self.offset, "rho": self.rho, "fits": self.fits}
         if self.generator is not None:   # the minibatch order: a resumed run repeats the uninterrupted one
             state["generator"] = self.generator.get_state()
         return state
@@ -100,5 +132,6 @@ class TDCritic(Critic):
         self.net.load_state_dict(state["net"])
         self.opt.load_state_dict(state["opt"])
         self.offset, self.rho = float(state["offset"]), float(state["rho"])
+        self.fits = int(state.get("fits", 1))   # an older checkpoint: it was fitted, so warm
         if self.generator is not None and "generator" in state:
             self.generator.set_state(state["generator"])

@@ -71,7 +71,8 @@ def theorem7_ih_gradient(policy, succ, mu, v_next, params, **cost) -> list[torch
 
 def theorem8_gradient(policy, succ: Successors, mu: torch.Tensor, v_next: torch.Tensor,
                       gbar: float, params: Sequence[torch.Tensor], *, cost_type: str = "lmdp",
-                      cost_next: torch.Tensor | None = None) -> list[torch.Tensor]:
+                      cost_next: torch.Tensor | None = None, f_next: torch.Tensor | None = None,
+                      chunk: int | None = None) -> list[torch.Tensor]:
     """Theorem 8, corrected (MATH.md §5), for tilted policies Π_θ ∝ P0 exp(−f_θ):
 
         g = − Σ_x μ(x) Cov_{x'∼Π(·|x)}[ ∇_θ f_θ(x'), w(x') ]
@@ -79,15 +80,40 @@ def theorem8_gradient(policy, succ: Successors, mu: torch.Tensor, v_next: torch.
     with w = ḡ v − f (LMDP) or w = ḡ v + ℓ (NMDP, state cost ℓ(x')), ḡ = γ (IHD) or 1
     (FE, IH) and μ the visitation of that formulation. Exact for every formulation; the
     surrogate −Σ_x μ(x) Σ_{x'} Π(x'|x) f_θ(x') (w(x') − Π[w](x)) has this gradient.
+
+    ``f_next``: f_θ at every candidate, already computed at *this* θ (the rollouts drew from
+    it), so only the differentiated pass is left. ``chunk``: candidates per forward/backward
+    pass (the surrogate is linear in f_θ, so the per-chunk gradients add up to the same g;
+    with ``f_next`` given). The coefficients are float64 whatever the network's dtype.
     """
-    f_next = policy.f(succ.next)
-    f_const = f_next.detach()
-    log_pi = succ.log_softmax(succ.log_base - f_const)
+    if f_next is None:
+        f_diff = policy.f(succ.next)
+        f_const = f_diff.detach()
+    else:
+        f_diff, f_const = None, f_next.detach()
+    weight = theorem8_weights(succ, mu, v_next, gbar, f_const.to(torch.float64), cost_type, cost_next)
+    surrogate = lambda w, f: -(w.to(f.dtype) * f).sum()
+    if f_diff is not None:
+        return _grad(surrogate(weight, f_diff), params)
+    n = len(succ)
+    step = n if not chunk else int(chunk)
+    grads = None
+    for lo in range(0, n, step):
+        part = _grad(surrogate(weight[lo:lo + step], policy.f(succ.next[lo:lo + step])), params)
+        grads = part if grads is None else [g.add_(p) for g, p in zip(grads, part)]
+    return grads if grads is not None else _grad(policy.f(succ.next[:0]).sum(), params)
+
+
+def theorem8_weights(succ: Successors, mu: torch.Tensor, v_next: torch.Tensor, gbar: float,
+                     f_next: torch.Tensor, cost_type: str = "lmdp",
+                     cost_next: torch.Tensor | None = None) -> torch.Tensor:
+    """The per-candidate factor μ(x) Π(x'|x) (w(x') − Π[w](x)) of Theorem 8's surrogate
+    (constants in θ: −Σ_i weight_i f_θ(x'_i) has the gradient g)."""
+    log_pi = succ.log_softmax(succ.log_base - f_next)
     pi = torch.exp(log_pi)
-    w = theorem8_w(f_const, v_next, gbar, cost_type, cost_next)
+    w = theorem8_w(f_next, v_next, gbar, cost_type, cost_next)
     w_centred = w - succ.expect(pi, w)[succ.seg]
-    surrogate = -(mu[succ.seg] * pi * w_centred * f_next).sum()
-    return _grad(surrogate, params)
+    return (mu[succ.seg] * pi * w_centred).detach()
 
 
 def theorem8_w(f_next: torch.Tensor, v_next: torch.Tensor, gbar: float, cost_type: str = "lmdp",

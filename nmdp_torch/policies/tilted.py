@@ -54,7 +54,8 @@ class FeatureMLPTilt(nn.Module):
         self.net = mlp(in_dim, hidden, 1, activation, dtype)
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
-        return self.net(self.featurize(states)).squeeze(-1)
+        # features in the network's dtype (a float32 network on float64 states)
+        return self.net(self.featurize(states).to(self.net[0].weight.dtype)).squeeze(-1)
 
 
 class LookupFeatures(nn.Module):

@@ -35,6 +35,8 @@ class CandidateTrajectories(Trajectories):
     exit_cost: torch.Tensor | None = None       # (B, L) terminal cost of x_{t+1} where it exits, else 0
     log_ratio: torch.Tensor | None = None       # (B, L) log Π/P0 of the drawn candidate (MATH.md §10)
     succ: Successors | None = None
+    f_next: torch.Tensor | None = None          # f_θ at every candidate of ``succ`` (tilted policies),
+                                                # the θ that drew them: the gradient's pass is not repeated
 
     @property
     def cost(self) -> torch.Tensor:
@@ -63,13 +65,19 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
     x = problem.initial_states(num) if start is None else start.clone()
     live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
     states, active, qs, kls, exits, exit_costs, nexts, bases, ratios = [x], [], [], [], [], [], [], [], []
+    keep_f, fs = keep_candidates and getattr(policy, "is_tilted", False), []
     with torch.no_grad():
         steps = range(horizon) if progress is None else show_progress(range(horizon), horizon, progress)
         for _ in steps:
             if fe and not bool(live.any()):
                 break
             succ = problem.candidates(x, scheme, M, generator)
-            log_pi = policy.log_prob(succ)
+            if keep_f:
+                f = policy.f(succ.next)
+                log_pi = succ.log_softmax(succ.log_base - f)     # = policy.log_prob(succ), f kept
+                fs.append(f.reshape(num, M))
+            else:
+                log_pi = policy.log_prob(succ)
             kls.append(policy.kl(problem.candidates(x, "gauss_hermite", kl_nodes)) if kl_nodes
                        else succ.expect(torch.exp(log_pi), log_pi - succ.log_base))
             qs.append(problem.q(x))
@@ -92,7 +100,7 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
                 live = live & ~hit
     stack = lambda xs, dtype=torch.float64: (torch.stack(xs, 1) if xs else torch.zeros(num, 0, dtype=dtype))
     act = stack(active, torch.bool)
-    succ = None
+    succ = f_next = None
     if keep_candidates and nexts:
         mask = act                                             # (B, L): sources in active.nonzero() order
         nxt = torch.stack(nexts, 1)[mask]                      # (S, M, n)
@@ -100,7 +108,8 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
         succ = Successors(seg=torch.arange(S).repeat_interleave(M), log_base=torch.stack(bases, 1)[mask].reshape(-1),
                           next=nxt.reshape(S * M, -1), num_sources=S,
                           source=torch.stack(states[:-1], 1)[mask])
+        f_next = torch.stack(fs, 1)[mask].reshape(-1) if keep_f else None
     return CandidateTrajectories(torch.stack(states, 1), act, burn_in=burn_in,
                                  exited=~live if fe else None, q=stack(qs), kl=stack(kls),
                                  terminal_next=stack(exits, torch.bool), exit_cost=stack(exit_costs), succ=succ,
-                                 log_ratio=stack(ratios))
+                                 log_ratio=stack(ratios), f_next=f_next)

@@ -76,6 +76,14 @@ class CandidateActorCriticTrainer(Trainer):
         self.policy = build_continuous_policy(cfg.policy, self.problem)
         self.params = list(self.policy.parameters())
         self.critic = build_continuous_critic(cfg.critic, self.problem, f, cfg.seed)
+        # float32 networks (f_θ, the TD critic); the softmax, KL, returns and Theorem 8's
+        # coefficients stay float64 (tests: float32 against float64 within tolerance)
+        self.dtype = {"float64": torch.float64, "float32": torch.float32}[value(a.network_dtype)]
+        if self.dtype != torch.float64:
+            self.policy.to(self.dtype)
+            if hasattr(self.critic, "cast"):
+                self.critic.cast(self.dtype)
+        self.chunk = int(a.chunk)
         self.optimizer_name = value(a.optimizer)
         if self.optimizer_name not in ("natural", "adam"):
             raise ConfigError(f"algo.optimizer={self.optimizer_name} is not available on problem=pendulum_lmdp "
@@ -107,7 +115,9 @@ class CandidateActorCriticTrainer(Trainer):
 
         succ, mu = traj.succ, traj.source_weights(f)
         v_next = self.candidate_values(succ)
-        grads = theorem8_gradient(self.policy, succ, mu, v_next, f.gbar, self.params)
+        # f_θ at the candidates comes from the rollouts (same θ): one differentiated pass, in chunks
+        grads = theorem8_gradient(self.policy, succ, mu, v_next, f.gbar, self.params,
+                                  f_next=traj.f_next, chunk=self.chunk)
         distributed.all_reduce_mean(grads)
         info["grad_norm"] = math.sqrt(sum(float((g * g).sum()) for g in grads))
 
@@ -147,7 +157,9 @@ class CandidateActorCriticTrainer(Trainer):
 
     def candidate_values(self, succ: Successors) -> torch.Tensor:
         """v(x') at every candidate, with the terminal cost (the pendulum's: 0) on first-exit arrivals."""
-        v = self.critic.values(succ.next)
+        n, k = len(succ), self.chunk
+        v = torch.cat([self.critic.values(succ.next[lo:lo + k]) for lo in range(0, n, k)]) if n else \
+            self.critic.values(succ.next)
         if self.formulation.first_exit:
             v = torch.where(self.problem.is_terminal(succ.next), self.problem.terminal_value(succ.next), v)
         return v
