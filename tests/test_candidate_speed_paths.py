@@ -215,7 +215,7 @@ def test_trainer_float32_first_step_matches_float64(tmp_path):
     from conftest import compose
     from nmdp_torch.trainers import build_trainer
     base = ["problem=pendulum_lmdp", "formulation=ihd", "algo.num_trajectories=8", "algo.horizon=40",
-            "algo.candidates=8", "critic.epochs=3", "critic.warm_epochs=1", "algo.chunk=500"]
+            "algo.candidates=8", "critic.epochs=3", "algo.critic_warm_epochs=1", "algo.chunk=500"]
     t64 = build_trainer(compose(*base), str(tmp_path / "a"))
     t32 = build_trainer(compose(*base, "algo.network_dtype=float32"), str(tmp_path / "b"))
     assert next(t32.policy.parameters()).dtype == torch.float32 and t32.critic.dtype == torch.float32
@@ -224,3 +224,19 @@ def test_trainer_float32_first_step_matches_float64(tmp_path):
     assert i32["grad_norm"] == pytest.approx(i64["grad_norm"], rel=1e-3)
     for t in (t64, t32):                             # a second, warm step runs
         assert math.isfinite(t.train_step(1)["grad_norm"])
+
+
+# ---------------------------------------------------------------------- dense candidate reductions
+def test_dense_softmax_and_sampling_equal_the_segment_versions(pend):
+    from nmdp_torch.rollouts.candidates import dense_log_softmax, dense_sample
+    gen = torch.Generator().manual_seed(2)
+    num, M = 500, 16
+    x = torch.randn(num, 2, generator=gen, dtype=torch.float64)
+    succ = pend.candidates(x, "random", M, gen)
+    logits = succ.log_base + 3 * torch.randn(num * M, generator=gen, dtype=torch.float64)
+    lp = dense_log_softmax(logits, num, M)
+    assert torch.allclose(lp, succ.log_softmax(logits), rtol=0, atol=1e-12)
+    a = dense_sample(lp, num, M, torch.Generator().manual_seed(7))
+    b = succ.sample(lp, torch.Generator().manual_seed(7))
+    assert bool(((a // M) == torch.arange(num)).all())               # one draw inside each source's set
+    assert float((a == b).double().mean()) > 0.99                    # the same draws (ties to rounding aside)

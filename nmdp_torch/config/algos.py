@@ -214,7 +214,9 @@ class CandidateActorCriticConfig:
     eval_kl_nodes: int = 32        # ... random only: KL(Π‖P0) per step by this many Gauss–Hermite nodes
     eval_burn_in: int = 200        # ... IH: steps discarded before averaging
     network_dtype: NetworkDtype = NetworkDtype.float64  # f_θ's and the TD critic's networks
-    chunk: int = 32768             # candidates per network pass in the gradient and critic values
+    critic_warm_epochs: Optional[int] = None  # critic=td: passes on every fit after the first (a warm
+                                   # start: its network holds the last policy's value); null: critic.epochs
+    chunk: int = 4096              # candidates per network pass in the gradient and critic values
                                    # (bounded activations: cache-friendly, less memory; same result)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import List, Optional
+from typing import List
 
 from .policies import Activation
 
@@ -43,8 +43,6 @@ class TDCriticConfig:
     activation: Activation = Activation.tanh
     lr: float = 3e-3
     epochs: int = 20                      # passes over each batch, targets recomputed per pass
-    warm_epochs: Optional[int] = None     # passes on every fit after the first (warm start: the
-                                          # network already holds the last policy's value); null: epochs
     minibatch: int = 4096
 
 

@@ -80,7 +80,6 @@ RANGES: dict[str, Range] = {
     "critic.lam": UNIT, "critic.ridge": ge(0), "critic.memory": Range(0.0, 1.0, False, True),
     "critic.memory_max_kl": ge(0), "critic.rbf_centres": ge(2), "critic.rbf_omega_max": gt(0),
     "critic.hidden": COUNT, "critic.lr": gt(0), "critic.epochs": COUNT, "critic.minibatch": COUNT,
-    "critic.warm_epochs": COUNT,
     # algo
     "algo.iterations": COUNT, "algo.lr": gt(0), "algo.num_trajectories": COUNT, "algo.horizon": COUNT,
     "algo.burn_in": ge(0), "algo.max_kl": gt(0), "algo.max_kl_final": gt(0), "algo.weight_decay": ge(0),
@@ -98,6 +97,7 @@ RANGES: dict[str, Range] = {
     "algo.cg_damping": ge(0), "algo.fisher_sources": COUNT, "algo.eval_rollouts": ge(2),
     "algo.eval_candidates": ge(2), "algo.eval_kl_nodes": ge(2), "algo.eval_burn_in": ge(0),
     "algo.certificate_rollouts": ge(0), "algo.chunk": COUNT,
+    "algo.critic_warm_epochs": COUNT,
     # top level (train.yaml, evaluate.yaml)
     "seed": SEED, "checkpoint_every": COUNT, "log_every": COUNT, "num_threads": COUNT,
     "num_rollouts": ge(2),

@@ -48,7 +48,7 @@ def build_tabular_critic(cfg: DictConfig, problem: TabularProblem, formulation: 
         net = mlp(problem.features.shape[1], list(cfg.hidden), 1, value(cfg.activation))
         return TDCritic(net, LookupFeatures(problem.features), formulation, lam=cfg.lam,
                         lr=cfg.lr, epochs=cfg.epochs, minibatch=cfg.minibatch,
-                        generator=generator(seed, "critic"), warm_epochs=cfg.get("warm_epochs"))
+                        generator=generator(seed, "critic"))
     raise ConfigError(f"critic={name} does not apply to tabular problems (exact, lstd, td)")
 
 
@@ -60,8 +60,7 @@ def build_continuous_critic(cfg: DictConfig, problem, formulation: Formulation, 
         torch.manual_seed(seed)
         net = mlp(problem.features(problem.start).shape[-1], list(cfg.hidden), 1, value(cfg.activation))
         return TDCritic(net, problem.features, formulation, lam=cfg.lam, lr=cfg.lr, epochs=cfg.epochs,
-                        minibatch=cfg.minibatch, generator=generator(seed, "critic"),
-                        warm_epochs=cfg.get("warm_epochs"))
+                        minibatch=cfg.minibatch, generator=generator(seed, "critic"))
     if name == "lstd":
         if problem.name != "pendulum_lmdp":
             raise ConfigError(f"critic=lstd's RBF grid is laid over the pendulum's (α, ω); problem={problem.name} "

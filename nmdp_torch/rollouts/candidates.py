@@ -65,23 +65,25 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
     x = problem.initial_states(num) if start is None else start.clone()
     live = ~problem.is_terminal(x) if fe else torch.ones(num, dtype=torch.bool)
     states, active, qs, kls, exits, exit_costs, nexts, bases, ratios = [x], [], [], [], [], [], [], [], []
-    keep_f, fs = keep_candidates and getattr(policy, "is_tilted", False), []
+    tilted = getattr(policy, "is_tilted", False)
+    keep_f, fs = keep_candidates and tilted, []
     with torch.no_grad():
         steps = range(horizon) if progress is None else show_progress(range(horizon), horizon, progress)
         for _ in steps:
             if fe and not bool(live.any()):
                 break
             succ = problem.candidates(x, scheme, M, generator)
-            if keep_f:
+            if tilted:      # = policy.log_prob(succ), with f kept for the gradient
                 f = policy.f(succ.next)
-                log_pi = succ.log_softmax(succ.log_base - f)     # = policy.log_prob(succ), f kept
-                fs.append(f.reshape(num, M))
+                log_pi = dense_log_softmax(succ.log_base - f, num, M)
+                if keep_f:
+                    fs.append(f.reshape(num, M))
             else:
                 log_pi = policy.log_prob(succ)
             kls.append(policy.kl(problem.candidates(x, "gauss_hermite", kl_nodes)) if kl_nodes
-                       else succ.expect(torch.exp(log_pi), log_pi - succ.log_base))
+                       else (torch.exp(log_pi) * (log_pi - succ.log_base)).reshape(num, M).sum(1))
             qs.append(problem.q(x))
-            pick = succ.sample(log_pi, generator)
+            pick = dense_sample(log_pi, num, M, generator)
             ratios.append(log_pi[pick] - succ.log_base[pick])
             nxt = problem.next_states(x, succ, pick, scheme, M, generator)
             if keep_candidates:
@@ -113,3 +115,21 @@ def sample_candidate_trajectories(problem, policy, num: int, horizon: int, formu
                                  exited=~live if fe else None, q=stack(qs), kl=stack(kls),
                                  terminal_next=stack(exits, torch.bool), exit_cost=stack(exit_costs), succ=succ,
                                  log_ratio=stack(ratios), f_next=f_next)
+
+
+# ---------------------------------------------------------------------- dense candidate sets
+# problem.candidates gives every source exactly M contiguous candidates, so the segment
+# reductions of Successors are row reductions of an (num, M) view: one kernel instead of a
+# scatter, a gather and an index_add per step (the same values, to rounding).
+def dense_log_softmax(logits: torch.Tensor, num: int, M: int) -> torch.Tensor:
+    """``Successors.log_softmax`` for ``num`` sources of M contiguous candidates each."""
+    return torch.log_softmax(logits.reshape(num, M), 1).reshape(-1)
+
+
+def dense_sample(log_probs: torch.Tensor, num: int, M: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``Successors.sample`` for ``num`` sources of M contiguous candidates each: flat indices of
+    one draw per source, by inverse CDF on each row (the same uniform draws as ``segment_sample``)."""
+    csum = torch.cumsum(torch.exp(log_probs.detach()).reshape(num, M), 1)
+    u = torch.rand(num, generator=generator, dtype=csum.dtype, device=csum.device)
+    idx = torch.searchsorted(csum, (u * csum[:, -1]).unsqueeze(1), right=True).squeeze(1).clamp_(max=M - 1)
+    return torch.arange(num, device=csum.device) * M + idx

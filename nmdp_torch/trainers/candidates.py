@@ -83,6 +83,8 @@ class CandidateActorCriticTrainer(Trainer):
             self.policy.to(self.dtype)
             if hasattr(self.critic, "cast"):
                 self.critic.cast(self.dtype)
+        if a.critic_warm_epochs is not None and hasattr(self.critic, "warm_epochs"):
+            self.critic.warm_epochs = int(a.critic_warm_epochs)     # warm start across iterations
         self.chunk = int(a.chunk)
         self.optimizer_name = value(a.optimizer)
         if self.optimizer_name not in ("natural", "adam"):
@@ -158,8 +160,8 @@ class CandidateActorCriticTrainer(Trainer):
     def candidate_values(self, succ: Successors) -> torch.Tensor:
         """v(x') at every candidate, with the terminal cost (the pendulum's: 0) on first-exit arrivals."""
         n, k = len(succ), self.chunk
-        v = torch.cat([self.critic.values(succ.next[lo:lo + k]) for lo in range(0, n, k)]) if n else \
-            self.critic.values(succ.next)
+        v = (torch.cat([self.critic.values(succ.next[lo:lo + k]) for lo in range(0, n, k)]) if n
+             else self.critic.values(succ.next))
         if self.formulation.first_exit:
             v = torch.where(self.problem.is_terminal(succ.next), self.problem.terminal_value(succ.next), v)
         return v
