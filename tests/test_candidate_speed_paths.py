@@ -240,3 +240,4 @@ def test_dense_softmax_and_sampling_equal_the_segment_versions(pend):
     b = succ.sample(lp, torch.Generator().manual_seed(7))
     assert bool(((a // M) == torch.arange(num)).all())               # one draw inside each source's set
     assert float((a == b).double().mean()) > 0.99                    # the same draws (ties to rounding aside)
+
