@@ -18,7 +18,8 @@ default config; *new*: this checkout with its default config. Each runs in its o
 2. **Full runs**, old and new started *at the same time* (they share the machine's load; the
    new one finishes first, after which the old one runs with less competition, so the measured
    ratio is conservative): training seconds, per-iteration seconds, the final Monte Carlo
-   evaluation's seconds, the whole run's seconds, and the final J and gap to the discretised J*.
+   evaluation's seconds, the whole run's seconds (wall clock, and the process's CPU seconds, which
+   depend less on what else the machine runs), and the final J and gap to the discretised J*.
 
 Prints tables, writes benchmarks/results/pendulum_lmdp_speed.json. Timings on a shared machine
 are noisy: the load (``os.getloadavg``) is recorded before and after each part.
@@ -80,21 +81,24 @@ if mode == "profile":
     C.trust_region_step = timed("trust_region", C.trust_region_step)
     trainer.train_step(0)                     # warm-up (the cold critic fit, allocations)
     T.clear()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(1, iters + 1):
         trainer.train_step(i)
     total = time.perf_counter() - t0
-    res = {"per_iteration_s": total / iters, **{k: v / iters for k, v in T.items()}}
-    res["other"] = res["per_iteration_s"] - sum(v for k, v in res.items() if k != "per_iteration_s")
+    res = {"per_iteration_s": total / iters, "per_iteration_cpu_s": (time.process_time() - c0) / iters,
+           **{k: v / iters for k, v in T.items()}}
+    res["other"] = res["per_iteration_s"] - sum(v for k, v in T.items()) / iters
 else:
-    stamps = []
+    stamps, cpu = [], []
     def logged(tr, iteration, s):
         stamps.append(time.perf_counter())
-    t0 = time.perf_counter()
+        cpu.append(time.process_time())
+    t0, c0 = time.perf_counter(), time.process_time()
     m = trainer.fit(callbacks=logged)
-    t_end = time.perf_counter()
+    t_end, c_end = time.perf_counter(), time.process_time()
     steps = [b - a for a, b in zip([t0] + stamps[:-1], stamps)]
     res = {"iterations": m["iterations"], "build_s": t_built - t_start,
+           "train_cpu_s": cpu[-1] - c0, "final_evaluation_cpu_s": c_end - cpu[-1], "run_cpu_s": c_end,
            "train_s": stamps[-1] - t0, "per_iteration_s": (stamps[-1] - t0) / len(stamps),
            "per_iteration_last_half_s": sum(steps[len(steps) // 2:]) / max(1, len(steps) - len(steps) // 2),
            "final_evaluation_s": t_end - stamps[-1], "run_s": t_end - t_start,
@@ -173,7 +177,8 @@ def main() -> None:
             print(f"  run {side} done: {result['runs'][side]['run_s']:.0f} s", file=sys.stderr)
         result["runs_load_before"], result["runs_load_after"] = before, load()
         o, n = result["runs"]["old"], result["runs"]["new"]
-        result["speedup"] = {k: o[k] / n[k] for k in ("per_iteration_s", "train_s", "final_evaluation_s", "run_s")}
+        result["speedup"] = {k: o[k] / n[k] for k in ("per_iteration_s", "train_s", "final_evaluation_s", "run_s",
+                                                     "train_cpu_s", "final_evaluation_cpu_s", "run_cpu_s") if k in o and k in n}
         rows = [{"side": s, **{k: r[k] for k in ("iterations", "per_iteration_s", "train_s", "final_evaluation_s",
                                                  "run_s", "objective", "objective_stderr", "relative_gap")}}
                 for s, r in result["runs"].items()]

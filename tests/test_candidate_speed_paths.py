@@ -4,10 +4,12 @@ rounding), the λ-return recursion, the warm-started critic, and float32 network
 
 Tolerances for float32: its unit roundoff is 6e-8; f_θ through three layers of width ≤ 64 carries
 a relative error of a few 1e-7 per candidate, and Theorem 8 is a *covariance* (centred sums
-over thousands of candidates), whose cancellation amplifies that relative error by the ratio
-Σ|terms| / |Σ terms| (10–100 for these policies). 1e-4 is above that with a margin and far
-below anything that matters for training (Monte Carlo noise of one iteration's gradient is
-of order 10 %, the trust region bounds each step's KL).
+over thousands of candidates), whose cancellation can amplify that relative error by the ratio
+Σ|terms| / |Σ terms|. Measured on the pendulum candidates below: 4e-7 to 5e-7; 1e-5 (gradients)
+leaves a factor 20 for other policies and platforms and is far below anything that matters for
+training (the Monte Carlo noise of one iteration's gradient is of order 10 %, and the trust
+region bounds each step's KL). The critic's values after three fits: 1e-3, looser because
+Adam's normalised steps pass rounding on.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from nmdp_torch.problems.random_graph import random_graph
 from nmdp_torch.rollouts.candidates import sample_candidate_trajectories
 from nmdp_torch.seeding import generator
 
-F32_TOL = 1e-4
+F32_TOL = 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -141,8 +143,7 @@ def pendulum_critic_batch(pend, form, seed=0):
 @pytest.mark.parametrize("form", ["ihd", "fe"])
 def test_float32_td_critic_matches_float64(pend, form):
     """Same initial network, same minibatches: after three fits the float32 critic's values are
-    within 1e-3 (relative) of the float64 critic's (Adam's normalised steps pass rounding on, so
-    the tolerance is looser than for one gradient)."""
+    within 1e-3 (relative) of the float64 critic's."""
     c64 = td_critic(pend.features, 3, form, epochs=4)
     c32 = td_critic(pend.features, 3, form, epochs=4).cast(torch.float32)
     assert c32.dtype == torch.float32

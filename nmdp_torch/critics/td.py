@@ -85,7 +85,6 @@ class TDCritic(Critic):
         if self.formulation.average_cost:
             self.rho = self.average_cost(batch)
         mask = batch.active
-        B, L = mask.shape
         # features of x_0..x_L once per fit, in the network's dtype (the states do not change)
         feats = self.featurize(batch.states).to(self.dtype)
         x = feats[:, :-1][mask]
