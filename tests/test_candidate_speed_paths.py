@@ -220,6 +220,7 @@ def test_trainer_float32_first_step_matches_float64(tmp_path):
     t64 = build_trainer(compose(*base), str(tmp_path / "a"))
     t32 = build_trainer(compose(*base, "algo.network_dtype=float32"), str(tmp_path / "b"))
     assert next(t32.policy.parameters()).dtype == torch.float32 and t32.critic.dtype == torch.float32
+    assert t32.critic.epochs == 3 and t32.critic.warm_epochs == 1
     i64, i32 = t64.train_step(0), t32.train_step(0)
     assert i32["objective"] == pytest.approx(i64["objective"], rel=1e-12)
     assert i32["grad_norm"] == pytest.approx(i64["grad_norm"], rel=1e-3)
@@ -242,3 +243,21 @@ def test_dense_softmax_and_sampling_equal_the_segment_versions(pend):
     assert bool(((a // M) == torch.arange(num)).all())               # one draw inside each source's set
     assert float((a == b).double().mean()) > 0.99                    # the same draws (ties to rounding aside)
 
+
+
+def test_warm_start_by_formulation(tmp_path):
+    """pendulum_lmdp's default warm-starts IHD only; FE and IH run critic.epochs on every fit;
+    an unknown formulation key fails in one line."""
+    from conftest import compose
+    from nmdp_torch.errors import ConfigError
+    from nmdp_torch.trainers import build_trainer
+    base = ["problem=pendulum_lmdp", "algo.num_trajectories=4", "algo.horizon=10", "algo.candidates=4"]
+    epochs = lambda *o: (lambda t: (t.critic.epochs, t.critic.warm_epochs))(
+        build_trainer(compose(*base, *o), str(tmp_path / "_".join(o).replace("=", "-").replace("/", "") or "d")))
+    assert epochs() == (20, 5)
+    assert epochs("formulation=fe") == (20, 20)
+    assert epochs("formulation=ih") == (20, 20)
+    assert epochs("formulation=fe", "algo.critic_warm_formulations=[ihd,fe]", "algo.critic_warm_epochs=3") == (20, 3)
+    assert epochs("algo.critic_warm_epochs=null") == (20, 20)
+    with pytest.raises(ConfigError, match="unknown formulation 'ihdd'"):
+        epochs("algo.critic_warm_formulations=[ihdd]")

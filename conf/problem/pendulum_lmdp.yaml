@@ -13,10 +13,14 @@ defaults:
 formulation:
   gamma: 0.99
 
-# Speed (benchmarks/pendulum_lmdp_speed.py, same final gap): float32 networks for f_θ and the
-# critic (softmax, KL, returns and Theorem 8's coefficients stay float64), and a warm-started
-# critic: 20 passes on the first fit, 5 on every later one (its network already holds the
-# previous policy's value). algo.network_dtype=float64 algo.critic_warm_epochs=null: the reference.
+# Speed (benchmarks/pendulum_lmdp_speed.py; docs/pendulum_lmdp.md#speed): float32 networks for
+# f_θ and the critic (softmax, KL, returns and Theorem 8's coefficients stay float64), and for IHD
+# a warm-started critic: 20 passes on the first fit, 5 on every later one (its network already
+# holds the previous policy's value). FE keeps 20 passes per fit: its batches are ~26-step
+# episodes, and the warm start cost its gap (seed 0: +1.1 % → +4.8 %) for no time saved. IH: not
+# measured with a warm start, so not given one. algo.network_dtype=float64 algo.critic_warm_epochs=null:
+# the reference.
 algo:
   network_dtype: float32
   critic_warm_epochs: 5
+  critic_warm_formulations: [ihd]

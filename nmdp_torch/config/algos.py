@@ -216,6 +216,7 @@ class CandidateActorCriticConfig:
     network_dtype: NetworkDtype = NetworkDtype.float64  # f_θ's and the TD critic's networks
     critic_warm_epochs: Optional[int] = None  # critic=td: passes on every fit after the first (a warm
                                    # start: its network holds the last policy's value); null: critic.epochs
+    critic_warm_formulations: List[str] = field(default_factory=lambda: ["ihd", "fe", "ih"])  # ... for these only
     chunk: int = 4096              # candidates per network pass in the gradient and critic values
                                    # (bounded activations: cache-friendly, less memory; same result)
 

@@ -83,7 +83,12 @@ class CandidateActorCriticTrainer(Trainer):
             self.policy.to(self.dtype)
             if hasattr(self.critic, "cast"):
                 self.critic.cast(self.dtype)
-        if a.critic_warm_epochs is not None and hasattr(self.critic, "warm_epochs"):
+        warm_forms = [str(x) for x in a.critic_warm_formulations]
+        unknown = sorted(set(warm_forms) - set(self.formulations))
+        if unknown:
+            raise ConfigError(f"algo.critic_warm_formulations: unknown formulation {unknown[0]!r} "
+                              f"(any of {', '.join(self.formulations)})")
+        if a.critic_warm_epochs is not None and f.name in warm_forms and hasattr(self.critic, "warm_epochs"):
             self.critic.warm_epochs = int(a.critic_warm_epochs)     # warm start across iterations
         self.chunk = int(a.chunk)
         self.optimizer_name = value(a.optimizer)
