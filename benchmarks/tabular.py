@@ -6,6 +6,8 @@ the self-checking rewrite (``benchmarks/legacy``, commit bcd1838), in one run.
     python benchmarks/tabular.py --sizes 1e4 1e5 1e6 1e7 --old-max 1e6
     python benchmarks/tabular.py --quick               # 10⁴ only (a smoke test)
     python benchmarks/tabular.py --train-max 1e5       # also the critic=exact trainer up to 10⁵
+    python benchmarks/tabular.py --sizes 1e6 --families open --formulations fe --old-max 0 \
+        --train-max 1e6 --train-gap 0.01 --name tabular_train_1e6   # the trainer at 10⁶, to a 1 % gap
 
 Problems, each at every size and formulation (FE, IHD with γ = 0.95, IH):
 open grids and four-room grids (goal bottom-right, step cost 1, passive random walk over
@@ -82,7 +84,9 @@ def one(spec: dict) -> dict:
 
 
 def train_exact(spec: dict) -> dict:
-    """The critic=exact trainer from f = 0 to a relative gap of 1e-6 (grids only)."""
+    """The critic=exact trainer from f = 0 to the relative gap ``spec["train_gap"]`` (default
+    1e-6; grids only). Records its wall time, iterations, final gap and how many policy
+    evaluations it solved (the rest came from its cache)."""
     import tempfile
 
     from hydra import compose, initialize_config_dir
@@ -97,13 +101,19 @@ def train_exact(spec: dict) -> dict:
     with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
         cfg = compose("train", overrides=[f"problem.height={side}", f"problem.width={side}",
                                           f"problem.layout={layout}", f"formulation={spec['form']}",
-                                          f"formulation.gamma={GAMMA}", "critic=exact", "algo.iterations=100",
-                                          "algo.target_gap=1e-6", "progress=false", "checkpoint_every=100000"])
+                                          f"formulation.gamma={GAMMA}", "critic=exact",
+                                          f"algo.iterations={spec.get('train_iterations', 100)}",
+                                          f"algo.target_gap={spec.get('train_gap', 1e-6)}", "progress=false",
+                                          "checkpoint_every=100000"])
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
-        m = build_trainer(cfg, d).fit()
-        return {"train_s": time.perf_counter() - t, "train_iterations": m["iterations"],
-                "train_gap": m["relative_gap"]}
+        trainer = build_trainer(cfg, d)
+        setup_s = time.perf_counter() - t       # problem and J* (the trainer solves it itself)
+        m = trainer.fit()
+        return {"train_s": time.perf_counter() - t, "train_setup_s": setup_s, "train_iterations": m["iterations"],
+                "train_gap": m["relative_gap"], "train_objective": m["objective"], "train_optimum": m["optimum"],
+                "train_target_gap": spec.get("train_gap", 1e-6),
+                "train_evaluations_solved": trainer.evaluations.solves}
 
 
 def main() -> None:
@@ -113,6 +123,8 @@ def main() -> None:
     ap.add_argument("--formulations", nargs="+", default=["fe", "ihd", "ih"])
     ap.add_argument("--old-max", type=float, default=1e5, help="run the old solver up to this many states")
     ap.add_argument("--train-max", type=float, default=0, help="run the critic=exact trainer up to this many states")
+    ap.add_argument("--train-gap", type=float, default=1e-6, help="the trainer's target relative gap")
+    ap.add_argument("--train-iterations", type=int, default=100, help="the trainer's iteration budget")
     ap.add_argument("--timeout", type=float, default=3600, help="seconds per solve")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--name", default="tabular", help="results file benchmarks/results/NAME.json")
@@ -125,6 +137,8 @@ def main() -> None:
         args.sizes, args.families = [1e4], ["open", "random"]
     rows = []
     cols = ["family", "states", "form", "solver", "solve_s", "peak_rss_gb", "relative_residual", "method", "optimum"]
+    if args.train_max:
+        cols += ["train_s", "train_iterations", "train_gap", "train_evaluations_solved"]
     for states in [int(s) for s in args.sizes]:
         for family in args.families:
             for form in args.formulations:
@@ -133,6 +147,8 @@ def main() -> None:
                         continue
                     spec = {"family": family, "states": states, "form": form, "solver": solver,
                             "train": solver == "new" and family != "random" and states <= args.train_max}
+                    if spec["train"]:
+                        spec.update(train_gap=args.train_gap, train_iterations=args.train_iterations)
                     t = time.perf_counter()
                     try:
                         out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", json.dumps(spec)],

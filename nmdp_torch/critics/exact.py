@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..exact.evaluation import PolicyEvaluation, evaluate_policy
+from ..exact.evaluation import EvaluationCache, PolicyEvaluation
 from ..problems.tabular import TabularProblem
 from .base import Critic
 
@@ -16,9 +16,11 @@ class ExactCritic(Critic):
         super().__init__(formulation, gamma)
         self.problem = problem
         self.evaluation: PolicyEvaluation | None = None
+        # a trainer that evaluates the same policy for its own log shares this cache
+        self.evaluations = EvaluationCache(problem, self.formulation)
 
     def evaluate(self, log_pi: torch.Tensor) -> PolicyEvaluation:
-        self.evaluation = evaluate_policy(self.problem, log_pi, self.formulation)
+        self.evaluation = self.evaluations(log_pi)
         if self.evaluation.rho is not None:
             self.rho = self.evaluation.rho
         return self.evaluation

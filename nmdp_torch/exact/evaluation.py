@@ -38,7 +38,8 @@ import torch
 
 from ..formulation import Formulation
 from ..problems.tabular import TabularProblem, reachable_to
-from .linalg import SingularSystemError, SparseSystem
+from . import linalg
+from .linalg import FactorizationTooLarge, SingularSystemError, SparseSystem
 
 GTH_MAX_N = 2500          # dense GTH fallback up to this many unknowns (~5 s)
 MAX_JUMPS = 1e10          # expected jumps to exit above which the sparse solve is not trusted
@@ -123,6 +124,38 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     if formulation.average_cost:
         return _average_cost(problem, chain, c)
     raise ValueError(f"formulation {formulation} has no policy evaluation here (fe, ihd, ih)")
+
+
+class EvaluationCache:
+    """``evaluate_policy`` with a memory of the last few policies.
+
+    The same edge log-probabilities (bit for bit) are never solved twice: a trainer that
+    evaluates the policy for its log, for its critic and for its line search (whose accepted
+    candidate is the next iteration's policy) pays for one solve. A new policy's iterative
+    solves start from the last value found (its Newton-like neighbour), which changes the
+    answer only at rounding level.
+    """
+
+    def __init__(self, problem: TabularProblem, formulation: Formulation | str, gamma: float | None = None,
+                 size: int = 3):
+        self.problem, self.formulation, self.size = problem, Formulation.of(formulation, gamma), size
+        self._entries: list[tuple[torch.Tensor, PolicyEvaluation, bool]] = []
+        self.solves = 0     # evaluations actually computed (the rest were remembered)
+
+    def __call__(self, log_pi: torch.Tensor, visitation: bool = True) -> PolicyEvaluation:
+        log_pi = log_pi.detach().to(torch.float64)
+        for k, (key, ev, full) in enumerate(self._entries):
+            if (full or not visitation) and key.shape == log_pi.shape and torch.equal(key, log_pi):
+                self._entries.insert(0, self._entries.pop(k))
+                return ev
+        v0 = None
+        if self._entries and bool(torch.isfinite(self._entries[0][1].v).all()):
+            v0 = self._entries[0][1].v
+        ev = evaluate_policy(self.problem, log_pi, self.formulation, visitation=visitation, v0=v0)
+        self.solves += 1
+        self._entries.insert(0, (log_pi.clone(), ev, visitation))
+        del self._entries[self.size:]
+        return ev
 
 
 def _dot_inf(w: np.ndarray, v: np.ndarray) -> float:
@@ -281,6 +314,8 @@ class _ExitSystem:
             raise NumericalError(f"the policy never exits from state {bad}, whose cost is not positive: "
                                  "its value is undefined")
         bk = b[self.keep] / self.Dk
+        if x0 is not None and self.keep.size:
+            self.sparse.order = np.argsort(x0[self.keep], kind="stable")   # downhill first
         xk = self._solve(bk, transpose=False, x0=None if x0 is None else x0[self.keep])
         while self._gth is None and np.all(b >= 0) and not np.all(xk[~self.bad] >= bk[~self.bad] * (1 - 1e-9)):
             # non-negative data forces x ≥ b̂ (x = b̂ + P̂x, x ≥ 0): a violation is a wrong solve
@@ -297,6 +332,8 @@ class _ExitSystem:
                 raise NumericalError("a policy-evaluation solve returned values below their one-step cost")
         x = np.full(self.m, np.inf)
         x[self.keep] = np.where(self.bad, np.inf, xk)
+        if np.all(np.isfinite(xk)):
+            self.sparse.order = np.argsort(xk, kind="stable")   # the visits flow the other way
         return x
 
     def visits(self, source: np.ndarray) -> np.ndarray:
@@ -362,7 +399,83 @@ def gth_solve(L: np.ndarray, U: np.ndarray, b: np.ndarray, transpose: bool = Fal
     return out
 
 
+DEFLATED_MIN_N = 2_000     # above this many states IH tries the deflated Krylov solve first
+
+
 def _average_cost(problem: TabularProblem, chain: _Chain, c: torch.Tensor) -> PolicyEvaluation:
+    """Stationary μ, average cost ρ and differential v for a unichain policy: by the deflated
+    system where an unpreconditioned Krylov method converges on it (chains that mix fast:
+    expanders), by pinning a state otherwise, or where its answer fails a check."""
+    if problem.n > DEFLATED_MIN_N:
+        out = _average_cost_deflated(problem, chain, c)
+        if out is not None:
+            return out
+    try:
+        return _average_cost_pinned(problem, chain, c)
+    except FactorizationTooLarge as e:
+        raise NumericalError(f"average-cost evaluation of {problem.n} states: the iterative solvers did not "
+                             f"converge and {e}") from None
+
+
+def _average_cost_deflated(problem: TabularProblem, chain: _Chain, c: torch.Tensor) -> PolicyEvaluation | None:
+    """μ, ρ and v from the deflated generator (MATH.md §2a, IH).
+
+    With L = I − Π written as D − Π_offdiag (D the escape rate, summed from the edges) and
+    w = 1/n, the matrix L + 1wᵀ is nonsingular for a unichain policy and has the spectrum of
+    L with its zero eigenvalue moved to w·1 = 1 (Brauer): its condition is the chain's mixing
+    time, not the return time to one state that a pin costs (~n on an expander). Then
+    (L + 1wᵀ)h = c gives ρ = w·h and v = h − μ·h; (Lᵀ + w1ᵀ)μ = w gives μ with μ·1 = 1.
+    Returns None (the caller pins a state instead) if GMRES stalls or an answer fails its
+    componentwise check.
+    """
+    n = problem.n
+    off = chain.row != chain.col
+    D = np.bincount(chain.row[off], chain.pi[off], n)
+    if not np.all(D > 0):
+        return None                              # a state the policy never leaves
+    Poff = sp.csr_matrix((chain.pi[off], (chain.row[off], chain.col[off])), shape=(n, n))
+    L = (sp.diags(D) - Poff).tocsr()
+    LT = L.T.tocsr()
+    absL, absLT = abs(L), abs(LT)
+    cn = c.numpy()
+    order = np.arange(n, dtype=np.int64)
+    try:
+        with np.errstate(all="ignore"):
+            mu, _ = linalg.gmres(lambda y: LT @ y + y.sum() / n, linalg.gs_preconditioner(LT, order),
+                                 np.full(n, 1.0 / n), abs_matvec=lambda y: absLT @ y + y.sum() / n)
+            h, _ = linalg.gmres(lambda y: L @ y + y.mean(), linalg.gs_preconditioner(L, order), cn,
+                                abs_matvec=lambda y: absL @ y + y.mean())
+    except linalg._Stalled:
+        return None
+    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(h))):
+        return None
+    # μ solves the singular system μᵀL = 0: sweeps keep it there and give its small entries
+    # their relative digits (each recomputed from the visits flowing into it)
+    tiny = 1e-300
+    for _ in range(linalg.REFINE_STEPS + 1):
+        mu = np.maximum(mu, 0.0)
+        mu /= mu.sum()
+        inflow = Poff.T @ mu
+        err = float((np.abs(D * mu - inflow) / np.maximum(D * mu + inflow, tiny)).max())
+        if err <= VERIFY_TOL:
+            break
+        linalg._gs_sweep(order, LT.indptr, LT.indices, LT.data, np.zeros(n), mu, True)
+    else:
+        return None
+    rho = float(mu @ cn)
+    if abs(rho - h.mean()) > 1e-9 * max(float(np.abs(cn).max()), 1e-300):
+        return None
+    v = h - mu @ h
+    # the Poisson equation's componentwise backward error, on the v returned
+    r = cn - rho - L @ v
+    denom = np.maximum(np.abs(cn) + abs(rho) + absL @ np.abs(v), tiny)
+    if not float((np.abs(r) / denom).max()) <= VERIFY_TOL:
+        return None
+    t = torch.as_tensor
+    return PolicyEvaluation(t(v), t(mu), c, rho, rho=rho, method="deflated")
+
+
+def _average_cost_pinned(problem: TabularProblem, chain: _Chain, c: torch.Tensor) -> PolicyEvaluation:
     """Stationary μ, average cost ρ and differential v for a unichain policy.
 
     Pin a state k: μ_x/μ_k is the expected number of visits to x between returns to k (a

@@ -8,6 +8,12 @@ shifted relatives). Two backends:
   stable for M-matrices and, unlike row pivoting, keeps the *componentwise* accuracy that
   solutions spanning hundreds of orders of magnitude (z = e^{−v}) need. Each solve is
   followed by iterative refinement until the componentwise backward error is at rounding.
+* ``ordered``: restarted GMRES, right-preconditioned by one forward Gauss–Seidel sweep in a
+  given order of the states (``SparseSystem.order``: increasing current value for A, the
+  reverse for Aᵀ). Where the policy moves downhill in value the matrix is nearly triangular
+  in that order and the sweep nearly inverts it (a handful of iterations on 10⁶-state grids);
+  on expanders and discounted systems GMRES converges in tens of iterations anyway. A run that
+  stops gaining is ended early and the next backend takes over.
 * ``krylov``: BiCGSTAB without preconditioner, for systems that are strongly diagonally
   dominant already (discounted: every row's exit rate is at least 1 − γ).
 * ``amg``: classical (Ruge–Stüben) algebraic multigrid from pyamg as the preconditioner of a
@@ -21,9 +27,13 @@ caller can tell a verified answer from a doubtful one.
 
 from __future__ import annotations
 
+import math
+import resource
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
+from numba import njit
 
 DIRECT_MAX_N = 200_000     # above this many unknowns "auto" uses AMG before the LU
 KRYLOV_MIN_N = 2_000       # above this, "auto" tries a short Krylov run first
@@ -35,8 +45,135 @@ UNDERFLOW = 1e-290         # componentwise checks stop where doubles lose digits
 AMG_TOL = 1e-13            # AMG's acceptance: ‖b − Ax‖∞ ≤ AMG_TOL · max(‖b‖∞, ‖|A||x|‖∞)
 
 
+GMRES_RESTART = 40
+GMRES_MAXITER = 400        # total inner iterations of the ordered backend
+GMRES_CHECK_EVERY = 20     # ... which ends itself unless each window gains GMRES_MIN_GAIN
+GMRES_MIN_GAIN = 0.1
+LU_MEMORY_FRACTION = 0.7   # the LU may use at most this share of the memory available
+
+
 class SingularSystemError(RuntimeError):
     """The LU met a zero pivot: the M-matrix is singular to working precision."""
+
+
+class FactorizationTooLarge(RuntimeError):
+    """The sparse LU's fill-in would exhaust the memory (it was stopped before it could)."""
+
+
+@njit(cache=True)
+def _gs_sweep(order, indptr, indices, data, r, z, forward):   # pragma: no cover (compiled)
+    """One in-place Gauss–Seidel sweep on A z = r, visiting ``order`` forward or backward."""
+    m = order.size
+    for k in range(m):
+        i = order[k] if forward else order[m - 1 - k]
+        s = r[i]
+        d = 0.0
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if j == i:
+                d += data[e]
+            else:
+                s -= data[e] * z[j]
+        z[i] = s / d
+
+
+def gs_preconditioner(A: sp.csr_matrix, order: np.ndarray):
+    """z = (D − L)⁻¹ r: one forward Gauss–Seidel sweep from zero in ``order`` (L: the part of
+    A below the diagonal in that order). Exact where A is triangular in that order."""
+    A = sp.csr_matrix(A)
+    indptr, indices, data = A.indptr, A.indices, A.data
+    order = np.ascontiguousarray(order, dtype=np.int64)
+
+    def apply(r):
+        z = np.zeros_like(r)
+        _gs_sweep(order, indptr, indices, data, np.ascontiguousarray(r), z, True)
+        return z
+    return apply
+
+
+class _Stalled(Exception):
+    pass
+
+
+def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matvec=None,
+          rtol: float = 1e-15, restart: int = GMRES_RESTART, maxiter: int = GMRES_MAXITER,
+          check_every: int = GMRES_CHECK_EVERY, min_gain: float = GMRES_MIN_GAIN,
+          floor: float = 1e-13) -> tuple[np.ndarray, int]:
+    """Restarted GMRES, right-preconditioned (its residual estimate is the true ‖b − Ax‖₂),
+    Gram–Schmidt twice, Givens rotations. Stops at ‖r‖₂ ≤ rtol‖b‖₂; when a window of
+    ``check_every`` iterations shrinks the residual by less than ``min_gain`` it returns if
+    the true residual is at the rounding floor (``floor``·‖|A||x| + |b|‖₂, with |A| applied
+    by ``abs_matvec``) and raises ``_Stalled`` otherwise, as it does after ``maxiter``
+    iterations. Returns (x, iterations)."""
+    n = b.size
+    x = np.zeros(n) if x0 is None else np.array(x0, dtype=np.float64)
+    bnorm = float(np.linalg.norm(b)) or 1.0
+    its, last = 0, None
+
+    def at_floor(x):
+        if abs_matvec is None:
+            return False
+        r = float(np.linalg.norm(b - matvec(x)))
+        return r <= floor * float(np.linalg.norm(abs_matvec(np.abs(x)) + np.abs(b)))
+
+    while True:
+        r = b - matvec(x) if its or x0 is not None else b.copy()
+        beta = float(np.linalg.norm(r))
+        if not math.isfinite(beta):
+            raise _Stalled
+        if beta <= rtol * bnorm:
+            return x, its
+        if its >= maxiter:
+            if at_floor(x):
+                return x, its
+            raise _Stalled
+        if last is None:
+            last = beta
+        V = np.empty((restart + 1, n))
+        Z = np.empty((restart, n))
+        H = np.zeros((restart + 1, restart))
+        cs, sn = np.zeros(restart), np.zeros(restart)
+        g = np.zeros(restart + 1)
+        g[0] = beta
+        V[0] = r / beta
+        k, stagnant = 0, False
+        while k < restart and its < maxiter:
+            Z[k] = precond(V[k])
+            w = matvec(Z[k])
+            for _ in range(2):           # classical Gram–Schmidt, twice (as stable as modified)
+                h = V[:k + 1] @ w
+                w -= h @ V[:k + 1]
+                H[:k + 1, k] += h
+            H[k + 1, k] = float(np.linalg.norm(w))
+            breakdown = not H[k + 1, k] > 0          # the Krylov space is invariant: x is exact
+            if not breakdown:
+                V[k + 1] = w / H[k + 1, k]
+            for j in range(k):
+                a, c = H[j, k], H[j + 1, k]
+                H[j, k], H[j + 1, k] = cs[j] * a + sn[j] * c, -sn[j] * a + cs[j] * c
+            d = math.hypot(H[k, k], H[k + 1, k])
+            if d == 0.0 or not math.isfinite(d):
+                raise _Stalled
+            cs[k], sn[k] = H[k, k] / d, H[k + 1, k] / d
+            H[k, k], H[k + 1, k] = d, 0.0
+            g[k + 1] = -sn[k] * g[k]
+            g[k] = cs[k] * g[k]
+            k += 1
+            its += 1
+            res = abs(g[k])
+            if its % check_every == 0:
+                if res > min_gain * last:
+                    stagnant = True
+                    break
+                last = res
+            if res <= rtol * bnorm or breakdown:
+                break
+        y = np.linalg.solve(np.triu(H[:k, :k]), g[:k]) if k else np.zeros(0)
+        x = x + y @ Z[:k]
+        if stagnant:
+            if at_floor(x):
+                return x, its
+            raise _Stalled
 
 
 PROBE_CHECK_EVERY = 25     # the Krylov probe looks at its residual this often ...
@@ -72,30 +209,43 @@ class SparseSystem:
     def __init__(self, A: sp.spmatrix, method: str = "auto"):
         self.A = sp.csr_matrix(A)
         self.n = self.A.shape[0]
-        if method not in ("auto", "direct", "amg", "krylov"):
+        if method not in ("auto", "direct", "amg", "krylov", "ordered"):
             raise ValueError(f"unknown linear solver {method!r}")
-        # "auto": small systems go straight to the LU; larger ones try a short Krylov run
-        # first (expanders and discounted systems converge in tens of iterations, where the LU
-        # fills in), then AMG above DIRECT_MAX_N, and the LU last
+        # "auto": small systems go straight to the LU; larger ones try a short Krylov run first
+        # (expanders and discounted systems converge in tens of iterations, where the LU fills
+        # in), then the ordered GMRES where an order is known (downhill policies), then AMG
+        # above DIRECT_MAX_N, and the LU last
         if method == "auto":
             self.backends = ["direct"] if self.n <= KRYLOV_MIN_N else \
-                ["krylov", "direct"] if self.n <= DIRECT_MAX_N else ["krylov", "amg", "direct"]
+                ["krylov", "ordered", "direct"] if self.n <= DIRECT_MAX_N else ["krylov", "ordered", "amg", "direct"]
         else:
             self.backends = [method] if method == "direct" else [method, "direct"]
         self._lu = None
         self._amg: dict[bool, object] = {}
         self._absA = None
-        self._krylov_failed = False
+        self._AT = None
+        self._failed: set[tuple[str, bool]] = set()
+        self.order: np.ndarray | None = None   # the ordered backend's sweep order for A (Aᵀ: reversed)
         self.backward_error = 0.0
         self.last_backend: str | None = None   # the backend whose answer the last solve returned
+        self.iterations = 0                    # inner iterations of the last iterative answer
 
     # ------------------------------------------------------------------ backends
     def _factor(self):
         if self._lu is None:
-            try:
-                self._lu = spl.splu(self.A.tocsc(), permc_spec="COLAMD", diag_pivot_thresh=0.0)
-            except RuntimeError as e:   # "Factor is exactly singular"
-                raise SingularSystemError(str(e)) from None
+            with _memory_cap(LU_MEMORY_FRACTION):
+                try:
+                    self._lu = spl.splu(self.A.tocsc(), permc_spec="COLAMD", diag_pivot_thresh=0.0)
+                except MemoryError:
+                    raise FactorizationTooLarge(
+                        f"the sparse LU of a {self.n}-unknown system needs more memory than is available "
+                        "(its fill-in: an expander-like graph)") from None
+                except RuntimeError as e:   # "Factor is exactly singular", or SuperLU out of memory
+                    if "memory" in str(e).lower():
+                        raise FactorizationTooLarge(
+                            f"the sparse LU of a {self.n}-unknown system needs more memory than is "
+                            f"available ({e})") from None
+                    raise SingularSystemError(str(e)) from None
         return self._lu
 
     def _hierarchy(self, transpose: bool):
@@ -140,14 +290,15 @@ class SparseSystem:
         for backend in self.backends:
             if backend == "direct":
                 break
-            if backend == "krylov" and self._krylov_failed:
-                continue   # it did not converge on this matrix before: do not pay for it again
+            if (backend, transpose) in self._failed or backend == "ordered" and self.order is None \
+                    and "ordered" not in self.backends[:1]:
+                continue   # it did not converge on this matrix before (or has no order): do not pay for it
             x = self._solve_iterative(b, transpose, x0, backend)
             if x is not None:
                 self.last_backend = backend
                 return x
-            if backend == "krylov":
-                self._krylov_failed = True
+            if backend in ("krylov", "ordered"):
+                self._failed.add((backend, transpose))
         self.last_backend = "direct"
         return self._solve_direct(b, transpose)
 
@@ -167,9 +318,53 @@ class SparseSystem:
         self.backward_error = self.residual_check(x, b, transpose) if np.all(np.isfinite(x)) else np.inf
         return x
 
+    def _abs(self, transpose: bool):
+        if self._absA is None:
+            self._absA = abs(self.A)
+        return self._absA.T if transpose else self._absA
+
+    def _transposed(self) -> sp.csr_matrix:
+        if self._AT is None:
+            self._AT = self.A.T.tocsr()
+        return self._AT
+
+    def _solve_ordered(self, b: np.ndarray, transpose: bool, x0: np.ndarray | None) -> np.ndarray | None:
+        """GMRES preconditioned by an ordered Gauss–Seidel sweep; polished by a few more sweeps
+        where the normwise answer misses the componentwise check."""
+        A = self._transposed() if transpose else self.A
+        order = np.arange(self.n) if self.order is None else self.order
+        if transpose:
+            order = order[::-1]
+        order = np.ascontiguousarray(order, dtype=np.int64)
+        try:
+            with np.errstate(all="ignore"):
+                absA = self._abs(transpose)
+                x, its = gmres(lambda y: A @ y, gs_preconditioner(A, order), b, x0=x0,
+                               abs_matvec=lambda y: absA @ y)
+        except (_Stalled, np.linalg.LinAlgError):
+            return None
+        if not np.all(np.isfinite(x)):
+            return None
+        self.iterations = its
+        scale = max(float(np.abs(b).max()), float((absA @ np.abs(x)).max()), 1e-300)
+        if np.abs(b - A @ x).max() > AMG_TOL * scale:
+            return None
+        self.backward_error = self.residual_check(x, b, transpose)
+        for _ in range(REFINE_STEPS):
+            if self.backward_error <= ITERATIVE_ACCEPT:
+                return x
+            # each sweep recomputes every entry from its neighbours: the small entries that a
+            # normwise solve leaves inaccurate get their relative digits back
+            _gs_sweep(order, A.indptr, A.indices, A.data, b, x, True)
+            _gs_sweep(order, A.indptr, A.indices, A.data, b, x, False)
+            self.backward_error = self.residual_check(x, b, transpose)
+        return x if self.backward_error <= ITERATIVE_ACCEPT else None
+
     def _solve_iterative(self, b: np.ndarray, transpose: bool, x0: np.ndarray | None,
                          backend: str) -> np.ndarray | None:
-        A = self.A.T.tocsr() if transpose else self.A
+        if backend == "ordered":
+            return self._solve_ordered(b, transpose, x0)
+        A = self._transposed() if transpose else self.A
         if backend == "krylov":   # the jump-chain systems have unit diagonals: no preconditioner
             class _Plain:
                 @staticmethod
@@ -206,3 +401,33 @@ class SparseSystem:
             if not np.all(np.isfinite(x)):
                 x = None
         return None
+
+
+class _memory_cap:
+    """Cap the address space while the LU factors, so that a fill-in that would exhaust the
+    memory makes SuperLU's allocation fail (an exception) instead of the kernel killing the
+    process. The cap is the current size plus ``fraction`` of the memory available."""
+
+    def __init__(self, fraction: float):
+        self.fraction = fraction
+        self.old = None
+
+    def __enter__(self):
+        try:
+            with open("/proc/self/status") as f:
+                vm = next(int(line.split()[1]) for line in f if line.startswith("VmSize:")) * 1024
+            with open("/proc/meminfo") as f:
+                avail = next(int(line.split()[1]) for line in f if line.startswith("MemAvailable:")) * 1024
+            self.old = resource.getrlimit(resource.RLIMIT_AS)
+            cap = vm + int(self.fraction * avail)
+            if self.old[1] != resource.RLIM_INFINITY:
+                cap = min(cap, self.old[1])
+            resource.setrlimit(resource.RLIMIT_AS, (cap, self.old[1]))
+        except (OSError, ValueError, StopIteration):   # no /proc (not Linux): no cap
+            self.old = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            resource.setrlimit(resource.RLIMIT_AS, self.old)
+        return False

@@ -31,7 +31,7 @@ from ..critics import CriticBatch, build_tabular_critic
 from ..errors import ConfigError
 from ..exact import lmdp, nmdp
 from ..formulation import Formulation
-from ..exact.evaluation import NumericalError, escape_probability, evaluate_policy, step_cost
+from ..exact.evaluation import EvaluationCache, NumericalError, escape_probability, evaluate_policy, step_cost
 from ..gradients.infinite_horizon import (exact_visitation, sampled_visitation, tabular_gradient,
                                          theorem8_w)
 from ..gradients.natural import natural_direction
@@ -73,6 +73,10 @@ class ActorCriticTrainer(Trainer):
         self.policy = build_tabular_policy(cfg.policy, self.problem)
         self.params = list(self.policy.parameters())
         self.critic = build_tabular_critic(cfg.critic, self.problem, self.formulation, cfg.seed)
+        # every exact evaluation goes through one cache (shared with an exact critic): the log,
+        # the critic and the line search ask for the same policies, each solved once
+        self.evaluations = getattr(self.critic, "evaluations", None) or EvaluationCache(self.problem,
+                                                                                         self.formulation)
         self.estimator = value(cfg.algo.estimator)
         if self.estimator == "theorem8" and not getattr(self.policy, "is_tilted", False):
             raise ConfigError(f"policy={cfg.policy.name} is not a tilt of P0, so Theorem 8 does not apply; "
@@ -221,7 +225,7 @@ class ActorCriticTrainer(Trainer):
         J_before = None
         if ratio is not None:
             J_before = self._last_objective if self._last_objective_iteration == self.iteration else \
-                evaluate_policy(p, log_pi, self.formulation, visitation=False).objective
+                self.evaluations(log_pi, visitation=False).objective
 
         def refuse() -> bool:
             new = self.edge_log_probs()
@@ -231,7 +235,7 @@ class ActorCriticTrainer(Trainer):
                     return True
             if ratio is not None:
                 try:
-                    J = evaluate_policy(p, new, self.formulation, visitation=False).objective
+                    J = self.evaluations(new, visitation=False).objective
                 except NumericalError:
                     return True
                 if not math.isfinite(J) or J > J_before + (ratio - 1.0) * max(abs(J_before), 1e-12):
@@ -261,7 +265,8 @@ class ActorCriticTrainer(Trainer):
         return 0.0, J
 
     def exact_objective(self) -> float:
-        J = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation).objective
+        # with visits: the accepted candidate is the next iteration's policy (one solve for both)
+        J = self.evaluations(self.edge_log_probs()).objective
         wd = float(self.cfg.algo.weight_decay)
         return J + 0.5 * wd * sum(float((p.detach() ** 2).sum()) for p in self.params) if wd else J
 
@@ -280,7 +285,7 @@ class ActorCriticTrainer(Trainer):
 
     # ------------------------------------------------------------------ exact monitoring
     def exact_scalars(self, log_pi: torch.Tensor) -> dict[str, float]:
-        ev = evaluate_policy(self.problem, log_pi, self.formulation)
+        ev = self.evaluations(log_pi)
         out = {"objective": ev.objective, "relative_gap": self.relative_gap(ev.objective)}
         mu = ev.mu / ev.mu.sum()
         out["kl_per_step"] = float(mu @ (ev.cost - (self.problem.q if self.problem.cost_type == "lmdp" else 0)))
@@ -309,7 +314,7 @@ class ActorCriticTrainer(Trainer):
         return self.critic.exact and scalars.get("relative_decrease", 1.0) <= CONVERGED
 
     def final_metrics(self) -> dict[str, Any]:
-        ev = evaluate_policy(self.problem, self.edge_log_probs(), self.formulation)
+        ev = self.evaluations(self.edge_log_probs())
         out = {"objective": ev.objective, "optimum": self.optimum.objective,
                "relative_gap": self.relative_gap(ev.objective), "formulation": self.formulation.name,
                "problem": self.problem.name, "num_states": self.problem.n,
