@@ -95,8 +95,11 @@ def test_evaluation_on_the_large_paths_matches_a_dense_solve(form, kind, monkeyp
     ev = evaluate_policy(p, log_pi, form, gamma)
     v, mu, J = dense_evaluation(p, log_pi, form, gamma)
     scale = max(1.0, float(np.abs(v).max()))
-    # the nearly improper state's value is ~e²⁰ steps: the dense solve itself carries ~1e-8
-    rtol = 1e-7 if kind == "nearly-improper" else 1e-10
+    # both answers carry rounding × conditioning, the expected number of steps to exit (FE:
+    # v / min cost; IHD ≤ 1/(1 − γ); IH: the mixing time, ~ v's spread / the cost's)
+    c = evaluation.step_cost(p, log_pi).numpy()
+    steps = scale / max(float(np.abs(c).min()), 1e-3)
+    rtol = max(1e-10, 1e-13 * steps)
     assert ev.objective == pytest.approx(J, rel=rtol)
     np.testing.assert_allclose(ev.v.numpy(), v, rtol=rtol, atol=rtol * scale)
     np.testing.assert_allclose(ev.mu.numpy(), mu, rtol=1e-6, atol=rtol * float(np.abs(mu).max()))
@@ -108,7 +111,8 @@ def test_deflated_average_cost_matches_the_pinned_lu(kind, monkeypatch):
     """An expander of 4000 states: the deflated solve is taken, and agrees with the pinned
     state LU to rounding (ρ, μ, and v with μ·v = 0)."""
     p = _self_loop_graph(4000, 5, "ih")
-    log_pi = policy(p, kind, "ih", seed=4)
+    log_pi = policy(p, kind, "ih", seed=4) if kind != "sharp" else \
+        lmdp.tilted_log_pi(p, 2.0 * torch.randn(p.n, generator=torch.Generator().manual_seed(4), dtype=torch.float64))
     ev = evaluate_policy(p, log_pi, "ih")
     assert ev.method == "deflated"
     with monkeypatch.context() as m:
@@ -123,10 +127,12 @@ def test_deflated_average_cost_matches_the_pinned_lu(kind, monkeypatch):
     assert float(ev.mu.min()) >= 0.0 and float(ev.mu.sum()) == pytest.approx(1.0, rel=1e-14)
 
 
-def test_slowly_mixing_chain_falls_back_from_the_deflated_solve():
-    """Two 1500-state expanders joined by a single pair of rare edges (mixing time ~10⁸ steps):
-    GMRES on the deflated system cannot resolve it, and the answer comes from the pinned path
-    (or the deflated one, verified) — equal to the dense solve either way."""
+@pytest.mark.parametrize("link", [1e-4, 1e-9])
+def test_slowly_mixing_chain_is_right_or_refused(link):
+    """Two 1500-state expanders joined by one pair of rare edges (probability ``link``), so
+    the chain mixes in ~5m/link steps: the answer agrees with the dense solve to rounding ×
+    that conditioning, or is a NumericalError where float64 cannot resolve it; never a wrong
+    number."""
     rng = np.random.default_rng(7)
     m = 1500
     n = 2 * m
@@ -138,16 +144,22 @@ def test_slowly_mixing_chain_falls_back_from_the_deflated_solve():
                 rows.append(base + x)
                 cols.append(base + int(y))
     P = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tolil()
-    P[0, m] = 1e-8 * P[0].sum()
-    P[m, 0] = 1e-8 * P[m].sum()
+    P[0, m] = link * P[0].sum()
+    P[m, 0] = link * P[m].sum()
     P = sp.csr_matrix(P)
     P = sp.diags(1.0 / np.asarray(P.sum(1)).ravel()) @ P
     q = np.r_[np.full(m, 1.0), np.full(m, 3.0)] + rng.uniform(0, 0.1, n)
     p = make_problem(P, q, np.full(n, 1.0 / n), np.zeros(n, dtype=bool)).validate("ih")
-    ev = evaluate_policy(p, p.log_p0, "ih")
     v, mu, rho = dense_evaluation(p, p.log_p0, "ih")
-    assert ev.rho == pytest.approx(rho, rel=1e-7)
-    np.testing.assert_allclose(ev.mu.numpy(), mu, rtol=1e-6, atol=1e-12)
+    try:
+        ev = evaluate_policy(p, p.log_p0, "ih")
+    except NumericalError as e:
+        assert link < 1e-6, e          # the well-resolved case must be answered
+        return
+    # the blocks trade probability ~link/(5m) per step: that mixing time is the conditioning
+    rtol = 1e-14 * 5 * m / link
+    assert ev.rho == pytest.approx(rho, rel=rtol)
+    np.testing.assert_allclose(ev.mu.numpy(), mu, rtol=rtol, atol=1e-14)
 
 
 # ---------------------------------------------------------------------- the ordered backend

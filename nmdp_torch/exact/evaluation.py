@@ -457,7 +457,7 @@ def _average_cost_deflated(problem: TabularProblem, chain: _Chain, c: torch.Tens
         mu /= mu.sum()
         inflow = Poff.T @ mu
         err = float((np.abs(D * mu - inflow) / np.maximum(D * mu + inflow, tiny)).max())
-        if err <= VERIFY_TOL:
+        if err <= linalg.ITERATIVE_ACCEPT:
             break
         linalg._gs_sweep(order, LT.indptr, LT.indices, LT.data, np.zeros(n), mu, True)
     else:
@@ -469,7 +469,7 @@ def _average_cost_deflated(problem: TabularProblem, chain: _Chain, c: torch.Tens
     # the Poisson equation's componentwise backward error, on the v returned
     r = cn - rho - L @ v
     denom = np.maximum(np.abs(cn) + abs(rho) + absL @ np.abs(v), tiny)
-    if not float((np.abs(r) / denom).max()) <= VERIFY_TOL:
+    if not float((np.abs(r) / denom).max()) <= linalg.ITERATIVE_ACCEPT:
         return None
     t = torch.as_tensor
     return PolicyEvaluation(t(v), t(mu), c, rho, rho=rho, method="deflated")

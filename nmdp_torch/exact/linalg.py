@@ -42,13 +42,14 @@ ITERATIVE_ACCEPT = 1e-12   # componentwise backward error an iterative answer mu
 REFINE_STEPS = 4
 ROUNDING = 1e-14           # componentwise backward error counted as rounding
 UNDERFLOW = 1e-290         # componentwise checks stop where doubles lose digits (2.2e-308 · 1e18)
+AMG_OWN_GMRES = True      # AMG preconditions this module's GMRES (one V-cycle per iteration)
 AMG_TOL = 1e-13            # AMG's acceptance: ‖b − Ax‖∞ ≤ AMG_TOL · max(‖b‖∞, ‖|A||x|‖∞)
 
 
 GMRES_RESTART = 40
 GMRES_MAXITER = 400        # total inner iterations of the ordered backend
-GMRES_CHECK_EVERY = 20     # ... which ends itself unless each window gains GMRES_MIN_GAIN
-GMRES_MIN_GAIN = 0.1
+GMRES_CHECK_EVERY = 5      # it looks for the rounding floor this often, and ends itself
+GMRES_MIN_GAIN = 0.1       # unless every two looks find the residual this much smaller
 LU_MEMORY_FRACTION = 0.7   # the LU may use at most this share of the memory available
 
 
@@ -96,36 +97,33 @@ class _Stalled(Exception):
 
 
 def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matvec=None,
-          rtol: float = 1e-15, restart: int = GMRES_RESTART, maxiter: int = GMRES_MAXITER,
-          check_every: int = GMRES_CHECK_EVERY, min_gain: float = GMRES_MIN_GAIN,
-          floor: float = 1e-13) -> tuple[np.ndarray, int]:
+          restart: int = GMRES_RESTART, maxiter: int = GMRES_MAXITER, check_every: int = GMRES_CHECK_EVERY,
+          min_gain: float = GMRES_MIN_GAIN, floor: float = 1e-14) -> tuple[np.ndarray, int]:
     """Restarted GMRES, right-preconditioned (its residual estimate is the true ‖b − Ax‖₂),
-    Gram–Schmidt twice, Givens rotations. Stops at ‖r‖₂ ≤ rtol‖b‖₂; when a window of
-    ``check_every`` iterations shrinks the residual by less than ``min_gain`` it returns if
-    the true residual is at the rounding floor (``floor``·‖|A||x| + |b|‖₂, with |A| applied
-    by ``abs_matvec``) and raises ``_Stalled`` otherwise, as it does after ``maxiter``
-    iterations. Returns (x, iterations)."""
+    Gram–Schmidt twice, Givens rotations.
+
+    Stops when the residual is at the rounding floor, ‖r‖₂ ≤ ``floor``·‖|A||x| + |b|‖₂ (|A|
+    applied by ``abs_matvec``; without it, ‖b‖₂), looked at every ``check_every`` iterations;
+    raises ``_Stalled`` when a window of 2·``check_every`` iterations shrinks the residual by
+    less than ``min_gain`` short of that floor, or after ``maxiter`` iterations.
+    Returns (x, iterations)."""
     n = b.size
     x = np.zeros(n) if x0 is None else np.array(x0, dtype=np.float64)
-    bnorm = float(np.linalg.norm(b)) or 1.0
+    bnorm = float(np.linalg.norm(b)) or 1e-300
+    absb = np.abs(b)
+
+    def target(x):
+        return floor * (float(np.linalg.norm(abs_matvec(np.abs(x)) + absb)) if abs_matvec is not None else bnorm)
+
     its, last = 0, None
-
-    def at_floor(x):
-        if abs_matvec is None:
-            return False
-        r = float(np.linalg.norm(b - matvec(x)))
-        return r <= floor * float(np.linalg.norm(abs_matvec(np.abs(x)) + np.abs(b)))
-
     while True:
         r = b - matvec(x) if its or x0 is not None else b.copy()
         beta = float(np.linalg.norm(r))
         if not math.isfinite(beta):
             raise _Stalled
-        if beta <= rtol * bnorm:
+        if beta <= target(x):
             return x, its
         if its >= maxiter:
-            if at_floor(x):
-                return x, its
             raise _Stalled
         if last is None:
             last = beta
@@ -136,7 +134,11 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
         g = np.zeros(restart + 1)
         g[0] = beta
         V[0] = r / beta
-        k, stagnant = 0, False
+        k, done = 0, False
+
+        def update(k):
+            y = np.linalg.solve(np.triu(H[:k, :k]), g[:k]) if k else np.zeros(0)
+            return x + y @ Z[:k]
         while k < restart and its < maxiter:
             Z[k] = precond(V[k])
             w = matvec(Z[k])
@@ -161,19 +163,17 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
             k += 1
             its += 1
             res = abs(g[k])
-            if its % check_every == 0:
-                if res > min_gain * last:
-                    stagnant = True
-                    break
-                last = res
-            if res <= rtol * bnorm or breakdown:
+            if breakdown:
                 break
-        y = np.linalg.solve(np.triu(H[:k, :k]), g[:k]) if k else np.zeros(0)
-        x = x + y @ Z[:k]
-        if stagnant:
-            if at_floor(x):
-                return x, its
-            raise _Stalled
+            if its % check_every == 0:
+                trial = update(k)
+                if res <= target(trial):
+                    return trial, its
+                if its % (2 * check_every) == 0:
+                    if res > min_gain * last:
+                        raise _Stalled
+                    last = res
+        x = update(k)
 
 
 PROBE_CHECK_EVERY = 25     # the Krylov probe looks at its residual this often ...
@@ -328,9 +328,11 @@ class SparseSystem:
             self._AT = self.A.T.tocsr()
         return self._AT
 
-    def _solve_ordered(self, b: np.ndarray, transpose: bool, x0: np.ndarray | None) -> np.ndarray | None:
-        """GMRES preconditioned by an ordered Gauss–Seidel sweep; polished by a few more sweeps
-        where the normwise answer misses the componentwise check."""
+    def _solve_ordered(self, b: np.ndarray, transpose: bool, x0: np.ndarray | None,
+                       precond=None) -> np.ndarray | None:
+        """GMRES preconditioned by an ordered Gauss–Seidel sweep (or by ``precond``: an AMG
+        V-cycle); polished by a few more sweeps where the normwise answer misses the
+        componentwise check."""
         A = self._transposed() if transpose else self.A
         order = np.arange(self.n) if self.order is None else self.order
         if transpose:
@@ -339,9 +341,9 @@ class SparseSystem:
         try:
             with np.errstate(all="ignore"):
                 absA = self._abs(transpose)
-                x, its = gmres(lambda y: A @ y, gs_preconditioner(A, order), b, x0=x0,
+                x, its = gmres(lambda y: A @ y, precond or gs_preconditioner(A, order), b, x0=x0,
                                abs_matvec=lambda y: absA @ y)
-        except (_Stalled, np.linalg.LinAlgError):
+        except (_Stalled, np.linalg.LinAlgError, ValueError, ArithmeticError):
             return None
         if not np.all(np.isfinite(x)):
             return None
@@ -364,6 +366,9 @@ class SparseSystem:
                          backend: str) -> np.ndarray | None:
         if backend == "ordered":
             return self._solve_ordered(b, transpose, x0)
+        if backend == "amg" and AMG_OWN_GMRES:
+            ml = self._hierarchy(transpose)
+            return None if ml is None else self._solve_ordered(b, transpose, x0, ml.aspreconditioner(cycle="V"))
         A = self._transposed() if transpose else self.A
         if backend == "krylov":   # the jump-chain systems have unit diagonals: no preconditioner
             class _Plain:
