@@ -105,12 +105,28 @@ def train_exact(spec: dict) -> dict:
                                           f"algo.iterations={spec.get('train_iterations', 100)}",
                                           f"algo.target_gap={spec.get('train_gap', 1e-6)}", "progress=false",
                                           "checkpoint_every=100000"])
+    from nmdp_torch.trainers.base import Callback
+    history: list[dict] = []
+
+    class Record(Callback):
+        """Each iteration's exact J, gap, step and time, written as it goes (a run stopped
+        early still leaves its progress in benchmarks/results/NAME_history.json)."""
+
+        def on_step_end(self, trainer, iteration, metrics):
+            history.append({"iteration": iteration, "objective": metrics.get("objective"),
+                            "relative_gap": metrics.get("relative_gap"), "step_size": metrics.get("step_size"),
+                            "wall_time_s": time.perf_counter() - t, "evaluations_solved": trainer.evaluations.solves})
+            print(json.dumps(history[-1]), file=sys.stderr, flush=True)
+            if spec.get("train_history"):
+                write_results(spec["train_history"], {"spec": spec, "history": history})
+
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         trainer = build_trainer(cfg, d)
         setup_s = time.perf_counter() - t       # problem and J* (the trainer solves it itself)
-        m = trainer.fit()
+        m = trainer.fit(Record())
         return {"train_s": time.perf_counter() - t, "train_setup_s": setup_s, "train_iterations": m["iterations"],
+                "train_history": history,
                 "train_gap": m["relative_gap"], "train_objective": m["objective"], "train_optimum": m["optimum"],
                 "train_target_gap": spec.get("train_gap", 1e-6),
                 "train_evaluations_solved": trainer.evaluations.solves}
@@ -148,7 +164,8 @@ def main() -> None:
                     spec = {"family": family, "states": states, "form": form, "solver": solver,
                             "train": solver == "new" and family != "random" and states <= args.train_max}
                     if spec["train"]:
-                        spec.update(train_gap=args.train_gap, train_iterations=args.train_iterations)
+                        spec.update(train_gap=args.train_gap, train_iterations=args.train_iterations,
+                                    train_history=f"{args.name}_history")
                     t = time.perf_counter()
                     try:
                         out = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", json.dumps(spec)],

@@ -87,11 +87,11 @@ def escape_probability(problem: TabularProblem, log_pi: torch.Tensor) -> torch.T
 
 def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: Formulation | str,
                     gamma: float | None = None, visitation: bool = True,
-                    v0: torch.Tensor | None = None) -> PolicyEvaluation:
+                    v0: torch.Tensor | None = None, mu_guess: torch.Tensor | None = None) -> PolicyEvaluation:
     """v, μ and J of the policy with edge log-probabilities ``log_pi``.
 
     ``visitation=False`` skips μ (one transposed solve) for IHD and FE when only v is needed.
-    ``v0``: a guess of v (the previous Newton iterate) that iterative solvers start from.
+    ``v0``, ``mu_guess``: guesses of v and μ (a nearby policy's) that iterative solvers start from.
     """
     formulation = Formulation.of(formulation, gamma)
     log_pi = log_pi.detach().to(torch.float64)
@@ -103,7 +103,9 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     if formulation.discounted:
         every = np.arange(n)
         x0 = None if v0 is None else v0.numpy()
-        sol = chain.exit_solve(every, cn, visit_source=mu0 if visitation else None, gamma=formulation.gamma, x0=x0)
+        m0 = None if mu_guess is None else mu_guess.numpy()
+        sol = chain.exit_solve(every, cn, visit_source=mu0 if visitation else None, gamma=formulation.gamma, x0=x0,
+                               visits0=m0)
         v, mu = sol.x, (sol.visits if visitation else np.full(n, np.nan))
         return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v), method=sol.method)
     if formulation.first_exit:
@@ -111,7 +113,8 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
         vT = problem.terminal_value().numpy()
         b = cn[N] + chain.Pi[N] @ vT          # vT is 0 off the terminals
         x0 = None if v0 is None or not bool(torch.isfinite(v0).all()) else v0.numpy()[N]
-        sol = chain.exit_solve(N, b, visit_source=mu0[N] if visitation else None, x0=x0)
+        m0 = None if mu_guess is None or not bool(torch.isfinite(mu_guess).all()) else mu_guess.numpy()[N]
+        sol = chain.exit_solve(N, b, visit_source=mu0[N] if visitation else None, x0=x0, visits0=m0)
         v = vT.copy()
         v[N] = sol.x
         mu = np.zeros(n)
@@ -148,10 +151,13 @@ class EvaluationCache:
             if (full or not visitation) and key.shape == log_pi.shape and torch.equal(key, log_pi):
                 self._entries.insert(0, self._entries.pop(k))
                 return ev
-        v0 = None
+        v0 = mu_guess = None
         if self._entries and bool(torch.isfinite(self._entries[0][1].v).all()):
             v0 = self._entries[0][1].v
-        ev = evaluate_policy(self.problem, log_pi, self.formulation, visitation=visitation, v0=v0)
+            full = [e for _, e, f in self._entries if f]
+            mu_guess = full[0].mu if full else None
+        ev = evaluate_policy(self.problem, log_pi, self.formulation, visitation=visitation, v0=v0,
+                             mu_guess=mu_guess)
         self.solves += 1
         self._entries.insert(0, (log_pi.clone(), ev, visitation))
         del self._entries[self.size:]
@@ -179,10 +185,11 @@ class _Chain:
         return _ExitSystem(self, unknowns, gamma)
 
     def exit_solve(self, unknowns: np.ndarray, b: np.ndarray, visit_source: np.ndarray | None = None,
-                   gamma: float = 1.0, x0: np.ndarray | None = None) -> "_ExitSolution":
+                   gamma: float = 1.0, x0: np.ndarray | None = None,
+                   visits0: np.ndarray | None = None) -> "_ExitSolution":
         system = self.exit_system(unknowns, gamma)
         x = system.values(b, x0=x0)
-        visits = None if visit_source is None else system.visits(visit_source)
+        visits = None if visit_source is None else system.visits(visit_source, visits0)
         return _ExitSolution(x, visits, system.improper, system.method)
 
 
@@ -336,9 +343,11 @@ class _ExitSystem:
             self.sparse.order = np.argsort(xk, kind="stable")   # the visits flow the other way
         return x
 
-    def visits(self, source: np.ndarray) -> np.ndarray:
+    def visits(self, source: np.ndarray, guess: np.ndarray | None = None) -> np.ndarray:
         """m = s + γ m Π_UU: expected (discounted) visits before exit, from the source s."""
-        y = self._solve(source[self.keep], transpose=True)
+        # the jump chain's unknown is D·m: a guess of the visits m is scaled to it
+        y0 = None if guess is None else guess[self.keep] * self.Dk
+        y = self._solve(source[self.keep], transpose=True, x0=y0)
         out = np.full(self.m, np.nan)
         out[self.keep] = np.where(self.bad, np.inf, y / self.Dk)
         out[self.infinite] = np.where(source[self.infinite] > 0, np.inf, np.nan)
