@@ -26,6 +26,13 @@ singular, and a plain solve then returns any number, negative ones included. So:
   trusted and the system is re-solved by GTH elimination (subtraction-free, accurate
   componentwise however ill-conditioned; dense, up to ``GTH_MAX_N`` unknowns), or, above
   that, those states get v = +inf: an upper bound, never a value below the true one.
+* IH above ``DEFLATED_MIN_N`` states is first solved through the deflated generator
+  L + 1wᵀ (MATH.md §2a), whose conditioning is the mixing time rather than the return time
+  to one pinned state; only a verified answer is kept, otherwise a state is pinned. A sparse
+  LU that would exhaust memory raises NumericalError (one line), never an out-of-memory kill.
+
+``EvaluationCache`` remembers the last few policies, so a trainer that asks for the same
+policy's evaluation several times (log, critic, line search) pays for one solve.
 """
 
 from __future__ import annotations

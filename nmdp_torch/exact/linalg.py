@@ -2,25 +2,31 @@
 solves with A and Aᵀ, each answer checked by its own residual.
 
 Every system here is a nonsingular M-matrix (I − P̂ with P̂ ≥ 0 substochastic, and its
-shifted relatives). Two backends:
+shifted relatives). Backends, tried in turn by ``"auto"``:
 
+* ``krylov``: a short BiCGSTAB run without preconditioner (a probe that ends itself when it
+  stops gaining), for systems that are well conditioned already: discounted ones (every
+  row's exit rate is at least 1 − γ) and expanders.
+* ``ordered`` (where an order is known): restarted GMRES, right-preconditioned by one
+  forward Gauss–Seidel sweep in ``SparseSystem.order`` (increasing value for A, the reverse
+  for Aᵀ). Where the policy moves downhill in value the matrix is nearly triangular in that
+  order: 35–40 iterations on a 10⁴–10⁵-state grid under a near-optimal policy. Each sweep
+  carries an error across one uphill step only, so on a 10⁶-state grid (paths of ~2000
+  steps, ~12 % of them uphill) it stalls and ends itself.
+* ``amg``: classical (Ruge–Stüben) algebraic multigrid from pyamg, one V-cycle per iteration
+  of the same GMRES (``AMG_OWN_GMRES``; else pyamg's BiCGSTAB/GMRES), for large systems where
+  the LU fills in (2-D stencils at 10⁶ states). Warm-starts from ``x0``.
 * ``direct``: a sparse LU (SuperLU) with diagonal pivots. Elimination on the diagonal is
   stable for M-matrices and, unlike row pivoting, keeps the *componentwise* accuracy that
   solutions spanning hundreds of orders of magnitude (z = e^{−v}) need. Each solve is
   followed by iterative refinement until the componentwise backward error is at rounding.
-* ``ordered``: restarted GMRES, right-preconditioned by one forward Gauss–Seidel sweep in a
-  given order of the states (``SparseSystem.order``: increasing current value for A, the
-  reverse for Aᵀ). Where the policy moves downhill in value the matrix is nearly triangular
-  in that order and the sweep nearly inverts it (a handful of iterations on 10⁶-state grids);
-  on expanders and discounted systems GMRES converges in tens of iterations anyway. A run that
-  stops gaining is ended early and the next backend takes over.
-* ``krylov``: BiCGSTAB without preconditioner, for systems that are strongly diagonally
-  dominant already (discounted: every row's exit rate is at least 1 − γ).
-* ``amg``: classical (Ruge–Stüben) algebraic multigrid from pyamg as the preconditioner of a
-  Krylov method, for large systems where the LU fills in (2-D stencils at 10⁶ states). It
-  warm-starts from ``x0`` (the previous Newton iterate's value) and is accepted only when
-  the max-norm residual check passes; otherwise the LU takes over.
+  It factors under an address-space cap (``LU_MEMORY_FRACTION`` of the memory available):
+  a fill-in that would exhaust memory (expanders: 10⁵ states) raises
+  ``FactorizationTooLarge`` instead of getting the process killed.
 
+An iterative answer is accepted only when its max-norm residual is at rounding and its
+componentwise backward error is at most ``ITERATIVE_ACCEPT`` (after a few Gauss–Seidel
+sweeps, which give small entries their relative digits back); otherwise the next backend runs.
 ``solve`` records ``backward_error`` (componentwise: max |b − Ax| / (|A||x| + |b|)) so the
 caller can tell a verified answer from a doubtful one.
 """
@@ -42,14 +48,15 @@ ITERATIVE_ACCEPT = 1e-12   # componentwise backward error an iterative answer mu
 REFINE_STEPS = 4
 ROUNDING = 1e-14           # componentwise backward error counted as rounding
 UNDERFLOW = 1e-290         # componentwise checks stop where doubles lose digits (2.2e-308 · 1e18)
-AMG_OWN_GMRES = True      # AMG preconditions this module's GMRES (one V-cycle per iteration)
+AMG_OWN_GMRES = True       # AMG preconditions this module's GMRES (one V-cycle per iteration)
 AMG_TOL = 1e-13            # AMG's acceptance: ‖b − Ax‖∞ ≤ AMG_TOL · max(‖b‖∞, ‖|A||x|‖∞)
 
 
-GMRES_RESTART = 40
-GMRES_MAXITER = 400        # total inner iterations of the ordered backend
+GMRES_RESTART = 60         # Krylov vectors kept (fewer above 3·10⁶ unknowns: memory)
+GMRES_MAXITER = 400        # total inner iterations of one GMRES solve
 GMRES_CHECK_EVERY = 5      # it looks for the rounding floor this often, and ends itself
-GMRES_MIN_GAIN = 0.1       # unless every two looks find the residual this much smaller
+GMRES_MIN_GAIN = 0.1       # unless the residual shrank this much over the last GMRES_WINDOW
+GMRES_WINDOW = 30          # iterations (AMG on a 10⁶-state grid gains 1.2× in its first 10)
 LU_MEMORY_FRACTION = 0.7   # the LU may use at most this share of the memory available
 
 
@@ -97,17 +104,20 @@ class _Stalled(Exception):
 
 
 def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matvec=None,
-          restart: int = GMRES_RESTART, maxiter: int = GMRES_MAXITER, check_every: int = GMRES_CHECK_EVERY,
-          min_gain: float = GMRES_MIN_GAIN, floor: float = 1e-14) -> tuple[np.ndarray, int]:
+          restart: int | None = None, maxiter: int = GMRES_MAXITER, check_every: int = GMRES_CHECK_EVERY,
+          min_gain: float = GMRES_MIN_GAIN, window: int = GMRES_WINDOW,
+          floor: float = 1e-14) -> tuple[np.ndarray, int]:
     """Restarted GMRES, right-preconditioned (its residual estimate is the true ‖b − Ax‖₂),
     Gram–Schmidt twice, Givens rotations.
 
     Stops when the residual is at the rounding floor, ‖r‖₂ ≤ ``floor``·‖|A||x| + |b|‖₂ (|A|
     applied by ``abs_matvec``; without it, ‖b‖₂), looked at every ``check_every`` iterations;
-    raises ``_Stalled`` when a window of 2·``check_every`` iterations shrinks the residual by
-    less than ``min_gain`` short of that floor, or after ``maxiter`` iterations.
+    raises ``_Stalled`` when the last ``window`` iterations shrank the residual by less than
+    ``min_gain`` short of that floor, or after ``maxiter`` iterations.
     Returns (x, iterations)."""
     n = b.size
+    if restart is None:
+        restart = int(min(GMRES_RESTART, max(20, 2e8 // max(n, 1))))
     x = np.zeros(n) if x0 is None else np.array(x0, dtype=np.float64)
     bnorm = float(np.linalg.norm(b)) or 1e-300
     absb = np.abs(b)
@@ -115,7 +125,7 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
     def target(x):
         return floor * (float(np.linalg.norm(abs_matvec(np.abs(x)) + absb)) if abs_matvec is not None else bnorm)
 
-    its, last = 0, None
+    its, seen = 0, {}          # residual at each look, by iteration
     while True:
         r = b - matvec(x) if its or x0 is not None else b.copy()
         beta = float(np.linalg.norm(r))
@@ -125,8 +135,7 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
             return x, its
         if its >= maxiter:
             raise _Stalled
-        if last is None:
-            last = beta
+        seen.setdefault(its, beta)
         V = np.empty((restart + 1, n))
         Z = np.empty((restart, n))
         H = np.zeros((restart + 1, restart))
@@ -169,10 +178,10 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
                 trial = update(k)
                 if res <= target(trial):
                     return trial, its
-                if its % (2 * check_every) == 0:
-                    if res > min_gain * last:
-                        raise _Stalled
-                    last = res
+                seen[its] = res
+                before = seen.get(its - window)
+                if before is not None and res > min_gain * before:
+                    raise _Stalled
         x = update(k)
 
 
@@ -368,7 +377,11 @@ class SparseSystem:
             return self._solve_ordered(b, transpose, x0)
         if backend == "amg" and AMG_OWN_GMRES:
             ml = self._hierarchy(transpose)
-            return None if ml is None else self._solve_ordered(b, transpose, x0, ml.aspreconditioner(cycle="V"))
+            if ml is None:
+                return None
+            x = self._solve_ordered(b, transpose, x0, ml.aspreconditioner(cycle="V"))
+            if x is not None:
+                return x     # else pyamg's own Krylov loop below has its try
         A = self._transposed() if transpose else self.A
         if backend == "krylov":   # the jump-chain systems have unit diagonals: no preconditioner
             class _Plain:
