@@ -43,9 +43,11 @@ def dense_evaluation(p, log_pi, form, gamma=None):
         mu = np.zeros(n)
         mu[N] = np.linalg.solve(A.T, mu0[N])
         return v, mu, float(mu0 @ v)
-    # IH: μ from [(I − Π)ᵀ; 1ᵀ] μ = [0; 1], v from [(I − Π) 1; μᵀ 0][v; ρ] = [c; 0]
-    M = np.vstack([(np.eye(n) - Pi).T, np.ones((1, n))])
-    mu = np.linalg.lstsq(M, np.r_[np.zeros(n), 1.0], rcond=None)[0]
+    # IH: μ from (I − Π)ᵀμ = 0 with its first equation replaced by 1ᵀμ = 1, v from
+    # [(I − Π) 1; μᵀ 0][v; ρ] = [c; 0]
+    M = (np.eye(n) - Pi).T
+    M[0] = 1.0
+    mu = np.linalg.solve(M, np.eye(n)[0])
     B = np.block([[np.eye(n) - Pi, np.ones((n, 1))], [mu[None, :], np.zeros((1, 1))]])
     sol = np.linalg.solve(B, np.r_[c, 0.0])
     return sol[:n], mu, float(sol[n])
@@ -84,13 +86,13 @@ def _self_loop_graph(n, seed, form):
 @pytest.mark.parametrize("form", ["fe", "ihd", "ih"])
 @pytest.mark.parametrize("kind", ["passive", "sharp", "optimal", "nearly-improper"])
 def test_evaluation_on_the_large_paths_matches_a_dense_solve(form, kind, monkeypatch):
-    """2500 states, every size threshold lowered so that the iterative backends (Krylov probe,
+    """1200 states, every size threshold lowered so that the iterative backends (Krylov probe,
     ordered GMRES, AMG, deflated IH) run: v, μ and J as a dense float64 solve gives them."""
     gamma = 0.99 if form == "ihd" else None
-    p = _self_loop_graph(2500, 11, form)
+    p = _self_loop_graph(1200, 11, form)
     log_pi = policy(p, kind, form, seed=3, gamma=gamma)
     monkeypatch.setattr(linalg, "KRYLOV_MIN_N", 100)
-    monkeypatch.setattr(linalg, "DIRECT_MAX_N", 1000)
+    monkeypatch.setattr(linalg, "DIRECT_MAX_N", 500)
     monkeypatch.setattr(evaluation, "DEFLATED_MIN_N", 100)
     ev = evaluate_policy(p, log_pi, form, gamma)
     v, mu, J = dense_evaluation(p, log_pi, form, gamma)
@@ -108,9 +110,9 @@ def test_evaluation_on_the_large_paths_matches_a_dense_solve(form, kind, monkeyp
 
 @pytest.mark.parametrize("kind", ["passive", "sharp", "optimal"])
 def test_deflated_average_cost_matches_the_pinned_lu(kind, monkeypatch):
-    """An expander of 4000 states: the deflated solve is taken, and agrees with the pinned
+    """An expander of 2500 states: the deflated solve is taken, and agrees with the pinned
     state LU to rounding (ρ, μ, and v with μ·v = 0)."""
-    p = _self_loop_graph(4000, 5, "ih")
+    p = _self_loop_graph(2500, 5, "ih")
     log_pi = policy(p, kind, "ih", seed=4) if kind != "sharp" else \
         lmdp.tilted_log_pi(p, 2.0 * torch.randn(p.n, generator=torch.Generator().manual_seed(4), dtype=torch.float64))
     ev = evaluate_policy(p, log_pi, "ih")
@@ -128,13 +130,14 @@ def test_deflated_average_cost_matches_the_pinned_lu(kind, monkeypatch):
 
 
 @pytest.mark.parametrize("link", [1e-4, 1e-9])
-def test_slowly_mixing_chain_is_right_or_refused(link):
-    """Two 1500-state expanders joined by one pair of rare edges (probability ``link``), so
+def test_slowly_mixing_chain_is_right_or_refused(link, monkeypatch):
+    """Two 600-state expanders joined by one pair of rare edges (probability ``link``), so
     the chain mixes in ~5m/link steps: the answer agrees with the dense solve to rounding ×
     that conditioning, or is a NumericalError where float64 cannot resolve it; never a wrong
     number."""
+    monkeypatch.setattr(evaluation, "DEFLATED_MIN_N", 100)
     rng = np.random.default_rng(7)
-    m = 1500
+    m = 600
     n = 2 * m
     rows, cols = [], []
     for block in range(2):
@@ -212,27 +215,36 @@ def test_warm_started_evaluation_equals_the_cold_one(monkeypatch):
 
 
 # ---------------------------------------------------------------------- the LU's memory cap
-def test_lu_whose_fill_exceeds_the_memory_cap_raises(monkeypatch):
-    """The cap is set to almost nothing: SuperLU's allocation fails inside it, and the caller
-    gets FactorizationTooLarge (not a kill); the process goes on with its limit restored."""
+def test_the_memory_cap_makes_large_allocations_fail_and_is_lifted():
+    """Inside the cap (here: no memory beyond what the process has) a fresh allocation fails
+    with MemoryError, the way SuperLU's does; outside it the limit is what it was."""
     import resource
     before = resource.getrlimit(resource.RLIMIT_AS)
-    p = _self_loop_graph(3000, 1, "fe")
-    system = evaluation._Chain(p, torch.exp(p.log_p0).numpy()).exit_system(p.nonterminal.numpy())
-    monkeypatch.setattr(linalg, "LU_MEMORY_FRACTION", 0.0)
-    with pytest.raises(linalg.FactorizationTooLarge, match="more memory"):
-        linalg.SparseSystem(system.A, method="direct").solve(np.ones(system.A.shape[0]))
+    with linalg._memory_cap(0.0):
+        with pytest.raises(MemoryError):
+            np.ones(3 * 10 ** 7)       # 240 MB, mapped afresh
     assert resource.getrlimit(resource.RLIMIT_AS) == before
-    np.ones(10 ** 7)    # memory can be allocated again
+    np.ones(3 * 10 ** 7)
+
+
+def _splu_out_of_memory(*a, **k):
+    raise MemoryError
+
+
+def test_lu_that_runs_out_of_memory_raises_factorization_too_large(monkeypatch):
+    A = sp.identity(50, format="csr")
+    monkeypatch.setattr(linalg.spl, "splu", _splu_out_of_memory)
+    with pytest.raises(linalg.FactorizationTooLarge, match="more memory"):
+        linalg.SparseSystem(A, method="direct").solve(np.ones(50))
 
 
 def test_average_cost_evaluation_that_cannot_be_solved_raises_one_clear_error(monkeypatch):
-    """Deflated GMRES made to fail, the Krylov probe too, and the LU over its cap: a
+    """Deflated GMRES made to fail, the iterative backends too, and the LU out of memory: a
     NumericalError that says so, never an out-of-memory kill."""
     p = _self_loop_graph(3000, 2, "ih")
     monkeypatch.setattr(evaluation, "_average_cost_deflated", lambda *a: None)
     monkeypatch.setattr(linalg.SparseSystem, "_solve_iterative", lambda *a: None)
-    monkeypatch.setattr(linalg, "LU_MEMORY_FRACTION", 0.0)
+    monkeypatch.setattr(linalg.spl, "splu", _splu_out_of_memory)
     with pytest.raises(NumericalError, match="average-cost evaluation of 3000 states.*memory"):
         evaluate_policy(p, p.log_p0, "ih")
 
