@@ -110,8 +110,9 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
     """Restarted GMRES, right-preconditioned (its residual estimate is the true ‖b − Ax‖₂),
     Gram–Schmidt twice, Givens rotations.
 
-    Stops when the residual is at the rounding floor, ‖r‖₂ ≤ ``floor``·‖|A||x| + |b|‖₂ (|A|
-    applied by ``abs_matvec``; without it, ‖b‖₂), looked at every ``check_every`` iterations;
+    Stops when the residual is at the rounding floor, ‖r‖₂ ≤ ``floor``·‖|A||x| + |b|‖₂ and
+    ‖r‖∞ ≤ ``floor``·max(‖b‖∞, ‖|A||x|‖∞) (|A| applied by ``abs_matvec``; without it,
+    ‖r‖₂ ≤ ``floor``·‖b‖₂), looked at every ``check_every`` iterations;
     raises ``_Stalled`` when the last ``window`` iterations shrank the residual by less than
     ``min_gain`` short of that floor, or after ``maxiter`` iterations.
     Returns (x, iterations)."""
@@ -122,8 +123,15 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
     bnorm = float(np.linalg.norm(b)) or 1e-300
     absb = np.abs(b)
 
-    def target(x):
-        return floor * (float(np.linalg.norm(abs_matvec(np.abs(x)) + absb)) if abs_matvec is not None else bnorm)
+    def at_floor(x, res):
+        """The 2-norm estimate first (cheap), then the max norm, which is what the callers
+        accept: ‖b − Ax‖∞ ≤ floor·max(‖b‖∞, ‖|A||x|‖∞)."""
+        if abs_matvec is None:
+            return res <= floor * bnorm
+        ax = abs_matvec(np.abs(x))
+        if res > floor * float(np.linalg.norm(ax + absb)):
+            return False
+        return float(np.abs(b - matvec(x)).max()) <= floor * max(float(absb.max()), float(ax.max()))
 
     its, seen = 0, {}          # residual at each look, by iteration
     while True:
@@ -131,7 +139,7 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
         beta = float(np.linalg.norm(r))
         if not math.isfinite(beta):
             raise _Stalled
-        if beta <= target(x):
+        if at_floor(x, beta):
             return x, its
         if its >= maxiter:
             raise _Stalled
@@ -176,7 +184,7 @@ def gmres(matvec, precond, b: np.ndarray, x0: np.ndarray | None = None, abs_matv
                 break
             if its % check_every == 0:
                 trial = update(k)
-                if res <= target(trial):
+                if at_floor(trial, res):
                     return trial, its
                 seen[its] = res
                 before = seen.get(its - window)
