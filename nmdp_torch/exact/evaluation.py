@@ -341,9 +341,7 @@ class _ExitSystem:
             elif self.sparse.last_backend != "direct":
                 # an iterative answer with a small backward error can still be far off on a
                 # nearly singular system: start again with the LU (whose trust checks follow)
-                self.sparse = SparseSystem(self.A, method="direct")
-                self._trusted, self.bad[:], self.method = None, False, "sparse"
-                xk = self._solve(bk, transpose=False)
+                xk = self._resolve_by_lu(bk)
             else:
                 raise NumericalError("a policy-evaluation solve returned values below their one-step cost")
         if self._gth is None and np.all(b >= 0):
@@ -353,6 +351,12 @@ class _ExitSystem:
         if np.all(np.isfinite(xk)):
             self.sparse.order = np.argsort(xk, kind="stable")   # the visits flow the other way
         return x
+
+    def _resolve_by_lu(self, bk: np.ndarray) -> np.ndarray:
+        """Forget the iterative backend and its trust verdicts; solve again by the LU."""
+        self.sparse = SparseSystem(self.A, method="direct")
+        self._trusted, self.bad[:], self.method = None, False, "sparse"
+        return self._solve(bk, transpose=False)
 
     def _forward_bound(self, bk: np.ndarray, xk: np.ndarray) -> np.ndarray:
         """|x − x*| ≤ A⁻¹|b̂ − A x| componentwise (A = I − γP̂ is an M-matrix: A⁻¹ ≥ 0), the
@@ -382,9 +386,7 @@ class _ExitSystem:
         if loose.any() and self.sparse.last_backend != "direct":
             iterative, kept = self.sparse, (self._trusted, self.bad.copy(), self.method)
             try:
-                self.sparse = SparseSystem(self.A, method="direct")
-                self._trusted, self.bad[:], self.method = None, False, "sparse"
-                x_lu = self._solve(bk, transpose=False)
+                x_lu = self._resolve_by_lu(bk)
                 bound = self._forward_bound(bk, x_lu)
                 xk, loose = x_lu, ~self.bad & ~(bound <= FORWARD_TOL * np.abs(x_lu))
             except (FactorizationTooLarge, NumericalError):   # no LU at this size: +inf where loose
