@@ -62,6 +62,9 @@ def one(spec: dict) -> dict:
         from legacy import lmdp as solver
     else:
         solver = lmdp
+        if spec.get("no_march"):     # the full sweeps alone, for the update counts beside the march
+            from nmdp_torch.exact import sweeping
+            sweeping.MARCH_MIN_DEPTH = 10 ** 18
     t = time.perf_counter()
     error = None
     try:
@@ -76,7 +79,8 @@ def one(spec: dict) -> dict:
     v = sol.v
     finite = bool(torch.isfinite(v).all())
     res = lmdp.bellman_residual(p, v, spec["form"], GAMMA, sol.rho).abs().max().item() if finite else math.inf
-    row.update(method=sol.method, optimum=sol.objective, reported_residual=sol.residual,
+    # sweeps: sweeps' worth of state updates (a march's partial sweeps counted by updates / n)
+    row.update(method=sol.method, sweeps=sol.iterations, optimum=sol.objective, reported_residual=sol.residual,
                relative_residual=res / max(1.0, float(v.abs().max())) if finite else math.inf)
     if spec.get("train"):
         row.update(train_exact(spec))
@@ -143,6 +147,7 @@ def main() -> None:
     ap.add_argument("--train-iterations", type=int, default=100, help="the trainer's iteration budget")
     ap.add_argument("--timeout", type=float, default=3600, help="seconds per solve")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--no-march", action="store_true", help="the new solver without marching (full sweeps only)")
     ap.add_argument("--name", default="tabular", help="results file benchmarks/results/NAME.json")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -152,7 +157,8 @@ def main() -> None:
     if args.quick:
         args.sizes, args.families = [1e4], ["open", "random"]
     rows = []
-    cols = ["family", "states", "form", "solver", "solve_s", "peak_rss_gb", "relative_residual", "method", "optimum"]
+    cols = ["family", "states", "form", "solver", "solve_s", "peak_rss_gb", "relative_residual", "method", "sweeps",
+            "optimum"]
     if args.train_max:
         cols += ["train_s", "train_iterations", "train_gap", "train_evaluations_solved"]
     for states in [int(s) for s in args.sizes]:
@@ -162,6 +168,7 @@ def main() -> None:
                     if solver == "old" and states > args.old_max:
                         continue
                     spec = {"family": family, "states": states, "form": form, "solver": solver,
+                            "no_march": args.no_march,
                             "train": solver == "new" and family != "random" and states <= args.train_max}
                     if spec["train"]:
                         spec.update(train_gap=args.train_gap, train_iterations=args.train_iterations,
