@@ -142,25 +142,15 @@ def test_one_line_errors(tmp_path):
     with pytest.raises(UserError, match="MuJoCo cannot load") as e:
         load_mjcf(str(bad))
     assert "\n" not in str(e.value)
-    rk4 = tmp_path / "rk4.xml"
-    rk4.write_text(THREE_LINK.format(integrator="RK4"))
-    with pytest.raises(UserError, match="integrator RK4 is not supported"):
-        MuJoCoNMDP(load_mjcf(str(rk4)), tasks.cartpole_swing_up, horizon=5)
-    for snippet, match in [('type="slide" axis="1 0 0" damping="0.3"', "range limit"),
-                           ('<motor joint="s" gear="2"', "activation dynamics"),
-                           ('<motor joint="s" gear="2"', "bias term")]:
-        xml = THREE_LINK.format(integrator="Euler")
-        if match == "range limit":
-            xml = xml.replace(snippet, snippet + ' range="-1 1"')
-        elif match == "activation dynamics":
-            xml = xml.replace(snippet, '<general joint="s" dyntype="filter" dynprm="0.1"')
-        else:
-            xml = xml.replace(snippet, '<position joint="s" kp="10"')
-        f = tmp_path / "feature.xml"
-        f.write_text(xml)
-        with pytest.raises(UserError, match=match) as e:
-            MuJoCoNMDP(load_mjcf(str(f)), lambda q, v, u: q.sum(-1), horizon=5)
-        assert "\n" not in str(e.value)
+    # RK4, range limits and servos are recovered by replay (tests/test_mujoco_verified_recovery.py);
+    # activation dynamics is a state the trajectory does not show
+    xml = THREE_LINK.format(integrator="Euler").replace('<motor joint="s" gear="2"',
+                                                        '<general joint="s" dyntype="filter" dynprm="0.1"')
+    f = tmp_path / "feature.xml"
+    f.write_text(xml)
+    with pytest.raises(UserError, match="activation dynamics") as e:
+        MuJoCoNMDP(load_mjcf(str(f)), lambda q, v, u: q.sum(-1), horizon=5)
+    assert "\n" not in str(e.value)
     costs = tmp_path / "costs.py"
     costs.write_text(textwrap.dedent("""
         import torch

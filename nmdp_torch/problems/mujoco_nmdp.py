@@ -12,16 +12,27 @@ The world (``problem=mujoco``, and the shipped configs ``problem=pendulum|cartpo
   it); MuJoCo's own clamping of ``ctrl`` is switched off (``mjDSBL_CLAMPCTRL``), so the noise is
   never clipped and the transition density stays exact;
 * S(X) = Σ_{t<T} dt·cost(q_t, v_t, u_t) + terminal_cost(q_T, v_T), the user's torch functions;
-* ε is recovered from (x_t, x_{t+1}) alone by MuJoCo's discrete-time inverse dynamics
-  (``mj_inverse`` with ``mjENBL_INVDISCRETE``, exact for the Euler and implicit integrators):
-  the generalised force that produced v_{t+1} is B u (B = the constant actuator moment × gain,
-  nv × m), so u = B⁺ f for any m ≤ nv (under-actuated included; the unactuated rows of f are
-  zero up to round-off, see :meth:`MuJoCoNMDP.recover`).
+* ε is recovered from (x_t, x_{t+1}) alone (:meth:`MuJoCoNMDP.recover`), in two ways:
 
-What the recovery cannot handle exactly is refused with one line (:func:`check_model`):
-RK4 or other integrators, ball/free joints, joint limits, contacts, equality constraints,
-friction loss, actuators with activation dynamics, non-fixed gains, bias terms or
-non-joint transmissions, more actuators than degrees of freedom.
+  - **by inverse dynamics alone** where that is exact: Euler or implicit integrators, motors on
+    joints (fixed gain, no bias), no constraints. ``mj_inverse`` with ``mjENBL_INVDISCRETE`` gives
+    the generalised force f that took v_t to v_{t+1}; it is B u (B the constant actuator
+    moment × gain, nv × m), so u = B⁺ f for any m ≤ nv (the unactuated rows of f are zero up to
+    round-off);
+  - **verified, for everything else MuJoCo simulates with hinge and slide joints**: the RK4
+    integrator, joint and tendon limits, contacts, equality constraints, friction loss, servos
+    (bias terms), state-dependent gains, tendon and site transmissions. Inverse dynamics (on an
+    Euler copy of the model under RK4) gives a first guess; each transition is then *replayed*
+    through ``mj_step`` and the guess refined by Gauss–Newton on the step map u ↦ x_{t+1} until the
+    replay reproduces x_{t+1}; a transition it cannot reproduce raises :class:`SimulationError`
+    (the step is not invertible in the input there). Where a model has constraints, its
+    constraint solver is run to convergence (tolerance 1e-12, at least 100 iterations), so that
+    the step is the function of the input that the recovery inverts (MuJoCo's constraints are
+    soft, so a converged step is one-to-one in the input).
+
+What cannot be recovered is refused with one line (:func:`check_model`): ball and free joints
+(quaternion states), actuators with activation dynamics or plugins (a state the trajectory does
+not show), no-slip post-processing (not invertible), more actuators than degrees of freedom.
 
 log Π_θ(x'|x) is written as the Gaussian log-density of the recovered ε; the Jacobian
 |∂ε/∂x'| of the change of variables depends on (x, x') only, never on θ, so it is left out
@@ -30,6 +41,7 @@ log Π_θ(x'|x) is written as the Gaussian log-density of the recovered ε; the 
 
 from __future__ import annotations
 
+import copy
 import importlib
 import importlib.util
 import math
@@ -50,9 +62,14 @@ from ..errors import ConfigError, SimulationError, UserError
 D = torch.float64
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 _CTRL = mujoco.mjtState.mjSTATE_CTRL.value
+#: integrators with a discrete-time inverse (``mjENBL_INVDISCRETE``); RK4 is recovered by replay
 _INTEGRATORS = {mujoco.mjtIntegrator.mjINT_EULER: "Euler",
                 mujoco.mjtIntegrator.mjINT_IMPLICIT: "implicit",
                 mujoco.mjtIntegrator.mjINT_IMPLICITFAST: "implicitfast"}
+_KNOWN_INTEGRATORS = set(_INTEGRATORS) | {mujoco.mjtIntegrator.mjINT_RK4}
+#: the verified recovery: a replayed transition must match x_{t+1} to this relative accuracy
+RECOVERY_TOL = 1e-9
+RECOVERY_ITERATIONS = 8
 
 #: the command function the rollout engine calls: (state (k, n), t) -> command (k, m)
 StateCommandFn = Callable[[torch.Tensor, int], torch.Tensor]
@@ -88,29 +105,16 @@ def shipped_models() -> list[str]:
 
 
 def check_model(model: mujoco.MjModel) -> None:
-    """Refuse, in one line, what inverse-dynamics noise recovery cannot handle exactly."""
-    integ = mujoco.mjtIntegrator(model.opt.integrator)
-    if integ not in _INTEGRATORS:
-        raise UserError(f"problem.model: integrator {integ.name[6:]} is not supported: the noise is "
-                        f"recovered by discrete-time inverse dynamics, exact only for "
-                        f"{', '.join(_INTEGRATORS.values())}")
+    """Refuse, in one line, what noise recovery cannot handle (the rest is recovered exactly or
+    verified: :meth:`MuJoCoNMDP.recover`)."""
+    if model.opt.integrator not in _KNOWN_INTEGRATORS:
+        raise UserError(f"problem.model: integrator #{int(model.opt.integrator)} is not supported "
+                        f"(Euler, RK4, implicit, implicitfast)")
     for j in range(model.njnt):
         jt = mujoco.mjtJoint(model.jnt_type[j])
         if jt not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
             raise UserError(f"problem.model: joint {_name(model, mujoco.mjtObj.mjOBJ_JOINT, j)} is "
                             f"{jt.name[6:].lower()}: only hinge and slide joints are supported")
-        if model.jnt_limited[j]:
-            raise UserError(f"problem.model: joint {_name(model, mujoco.mjtObj.mjOBJ_JOINT, j)} has a range "
-                            f"limit (a constraint force): not supported; penalise the range in the cost")
-    if model.neq:
-        raise UserError("problem.model: equality constraints are not supported")
-    if model.ntendon and model.tendon_limited.any():
-        raise UserError("problem.model: limited tendons are not supported")
-    if (model.dof_frictionloss > 0).any():
-        raise UserError("problem.model: dof friction loss (a constraint force) is not supported")
-    if not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT and _can_collide(model):
-        raise UserError("problem.model: contacts are enabled and geoms can collide: not supported "
-                        "(add <flag contact=\"disable\"/> to <option>, or contype=\"0\" conaffinity=\"0\")")
     if model.nu == 0:
         raise UserError("problem.model: the model has no actuators")
     if model.nu > model.nv:
@@ -119,14 +123,45 @@ def check_model(model: mujoco.MjModel) -> None:
     for a in range(model.nu):
         name = _name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)
         if model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE:
-            raise UserError(f"problem.model: actuator {name} has activation dynamics: not supported")
-        if model.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED:
-            raise UserError(f"problem.model: actuator {name} has a state-dependent gain: not supported")
-        if model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE:
-            raise UserError(f"problem.model: actuator {name} has a bias term (position/velocity servo): "
-                            f"not supported, use <motor>")
-        if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
-            raise UserError(f"problem.model: actuator {name} does not act on a joint: not supported")
+            raise UserError(f"problem.model: actuator {name} has activation dynamics (a state the "
+                            f"trajectory does not show): not supported")
+        if model.actuator_plugin[a] >= 0:
+            raise UserError(f"problem.model: actuator {name} is a plugin: not supported")
+    if model.na or model.nplugin:
+        raise UserError("problem.model: activation or plugin states are not supported")
+    if model.opt.noslip_iterations > 0:
+        raise UserError("problem.model: noslip_iterations > 0: the no-slip post-processing makes the step "
+                        "not invertible in the input; set it to 0")
+
+
+def has_constraints(model: mujoco.MjModel) -> bool:
+    """Can the constraint solver act (limits, equalities, friction loss, contacts)?"""
+    return bool(model.jnt_limited.any() or model.neq or (model.ntendon and model.tendon_limited.any())
+                or (model.dof_frictionloss > 0).any()
+                or (model.ntendon and (model.tendon_frictionloss > 0).any())
+                or (not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT and _can_collide(model)))
+
+
+def inverse_dynamics_is_exact(model: mujoco.MjModel) -> bool:
+    """The class in which u = B⁺ f (f from ``mj_inverse``) is exact by construction: an Euler or
+    implicit integrator, motors on joints (fixed gain, no bias), no constraints."""
+    return (model.opt.integrator in _INTEGRATORS and not has_constraints(model)
+            and (model.actuator_trntype == mujoco.mjtTrn.mjTRN_JOINT).all()
+            and (model.actuator_gaintype == mujoco.mjtGain.mjGAIN_FIXED).all()
+            and (model.actuator_biastype == mujoco.mjtBias.mjBIAS_NONE).all())
+
+
+def _apart(points: torch.Tensor, values: torch.Tensor, sep: torch.Tensor, k: int) -> torch.Tensor:
+    """The k points (Z, m) of lowest value, each farther than sep (m,) from those chosen before it
+    (in the max-norm of the ratio); repeats the best when fewer qualify. (k, m)"""
+    chosen = []
+    for i in values.argsort()[:16 * k].tolist():
+        if all(((points[i] - points[j]).abs() / sep).amax() > 1 for j in chosen):
+            chosen.append(i)
+            if len(chosen) == k:
+                break
+    chosen += [chosen[0]] * (k - len(chosen))
+    return points[chosen]
 
 
 def _name(model, obj, i) -> str:
@@ -247,6 +282,11 @@ class MuJoCoNMDP:
         # the command is bounded by the policy, the noise is never clipped
         model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL
         model.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_INVDISCRETE
+        if has_constraints(model):
+            # the recovery inverts the step: the constraint solver runs to convergence
+            model.opt.tolerance = min(float(model.opt.tolerance), 1e-12)
+            model.opt.iterations = max(int(model.opt.iterations), 100)
+        self.exact_inverse = inverse_dynamics_is_exact(model)
         self.model, self.name, self.model_name, self.cost_name = model, name, model_name, cost_name
         self.nq, self.nv, self.m = model.nq, model.nv, model.nu
         self.n = self.nq + self.nv
@@ -283,8 +323,15 @@ class MuJoCoNMDP:
         self.nthread = int(nthread)
         self._pool = mujoco.rollout.Rollout(nthread=self.nthread)
         self._data = [mujoco.MjData(model) for _ in range(max(1, self.nthread))]
-        self._inv = mujoco.MjData(model)
+        # inverse dynamics (the first guess under RK4, which has no discrete inverse: an Euler copy)
+        self._inv_model = model
+        if model.opt.integrator not in _INTEGRATORS:
+            self._inv_model = copy.copy(model)
+            self._inv_model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+        self._inv = mujoco.MjData(self._inv_model)
         self.nstate = mujoco.mj_stateSize(model, _FULL)
+        self._template = np.empty(self.nstate)        # the default full state (mocap poses, …)
+        mujoco.mj_getState(model, mujoco.MjData(model), self._template, _FULL)
         self.iq, self.iv = 1, 1 + self.nq                  # FULLPHYSICS: [time, qpos, qvel, ...]
         self._models: dict[int, list] = {}
         self.B = self._input_matrix()                      # (nv, m): generalised force = B u
@@ -308,14 +355,17 @@ class MuJoCoNMDP:
         return mask
 
     def _input_matrix(self) -> torch.Tensor:
-        """B (nv, m): qfrc_actuator = B ctrl (joint transmissions, fixed gain, no bias: constant)."""
+        """B (nv, m): qfrc_actuator = B ctrl + bias at qpos0 (constant for motors on joints; the first
+        guess of the verified recovery otherwise)."""
         d = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, d)
+        bias = d.qfrc_actuator.copy()
         B = np.zeros((self.nv, self.m))
         for a in range(self.m):
             d.ctrl[:] = 0
             d.ctrl[a] = 1.0
             mujoco.mj_forward(self.model, d)
-            B[:, a] = d.qfrc_actuator
+            B[:, a] = d.qfrc_actuator - bias
         if np.linalg.matrix_rank(B) < self.m:
             raise UserError("problem.model: two actuators drive the same direction: the noise cannot be "
                             "recovered from the states")
@@ -400,7 +450,7 @@ class MuJoCoNMDP:
         return self._models[n]
 
     def new_state(self, k: int, qpos=None, qvel=None) -> np.ndarray:
-        s = np.zeros((k, self.nstate))
+        s = np.tile(self._template, (k, 1))
         s[:, self.iq:self.iv] = (self.init_qpos if qpos is None else torch.as_tensor(qpos, dtype=D)).numpy()
         s[:, self.iv:self.iv + self.nv] = (self.init_qvel if qvel is None else torch.as_tensor(qvel, dtype=D)).numpy()
         return s
@@ -413,7 +463,7 @@ class MuJoCoNMDP:
             d.warning[bad].number = 0
         self._pool.rollout(self.models(k), self._data, state, ctrl, skip_checks=True, nstep=1,
                            control_spec=_CTRL, initial_warmstart=None, state=out,
-                           sensordata=np.empty((k, 1, 0)), chunk_size=None)
+                           sensordata=np.empty((k, 1, self.model.nsensordata)), chunk_size=None)
         if any(d.warning[bad].number for d in self._data):
             # MuJoCo resets a diverged state to qpos0 and only warns: a wrong transition, never silent
             speed = float(np.abs(state[:, self.iv:self.iv + self.nv]).max())
@@ -440,7 +490,7 @@ class MuJoCoNMDP:
         out = np.empty((k, T, self.nstate))
         self._pool.rollout(self.models(k), self._data, state, np.ascontiguousarray(u.numpy()),
                            skip_checks=True, nstep=T, control_spec=_CTRL, initial_warmstart=None,
-                           state=out, sensordata=np.empty((k, T, 0)), chunk_size=None)
+                           state=out, sensordata=np.empty((k, T, self.model.nsensordata)), chunk_size=None)
         s = torch.cat([torch.from_numpy(state).unsqueeze(1), torch.from_numpy(out)], 1)
         return s[..., self.iq:self.iv].contiguous(), s[..., self.iv:self.iv + self.nv].contiguous()
 
@@ -485,7 +535,7 @@ class MuJoCoNMDP:
         v = qvel[:, :T].reshape(-1, self.nv).numpy()
         acc = ((qvel[:, 1:] - qvel[:, :T]) / self.dt).reshape(-1, self.nv).numpy()
         out = np.empty((q.shape[0], self.nv))
-        d, model, inverse = self._inv, self.model, mujoco.mj_inverse
+        d, model, inverse = self._inv, self._inv_model, mujoco.mj_inverse
         dq, dv, da, f = d.qpos, d.qvel, d.qacc, d.qfrc_inverse      # views, bound once
         for i in range(q.shape[0]):
             dq[:] = q[i]
@@ -496,16 +546,134 @@ class MuJoCoNMDP:
         return torch.from_numpy(out).reshape(k, T, self.nv)
 
     def recover(self, traj_or_qpos, qvel: Optional[torch.Tensor] = None, residual: bool = False):
-        """Applied inputs u_t (k, T, m) from a state trajectory alone: u = B⁺ f_t.
-        With ``residual`` also ‖f − B u‖_∞ per transition (zero for a genuine transition)."""
+        """Applied inputs u_t (k, T, m) from a state trajectory alone.
+
+        Where inverse dynamics is exact (:func:`inverse_dynamics_is_exact`) u = B⁺ f_t, and
+        ``residual`` is ‖f − B u‖_∞ per transition (zero for a genuine transition). Otherwise u is
+        verified by replay (:meth:`_replay_refine`) and ``residual`` is its relative miss; without
+        ``residual`` a transition no input reproduces raises :class:`SimulationError`."""
         qpos = traj_or_qpos
         if isinstance(traj_or_qpos, MJTrajectory):
             qpos, qvel = traj_or_qpos.qpos, traj_or_qpos.qvel
         f = self.generalized_forces(qpos, qvel)
         u = f @ self.B_pinv.T
+        if self.exact_inverse:
+            return (u, (f - u @ self.B.T).abs().amax(-1)) if residual else u
+        u, miss = self._replay_refine(qpos, qvel, u)
         if residual:
-            return u, (f - u @ self.B.T).abs().amax(-1)
+            return u, miss
+        if not (miss <= RECOVERY_TOL).all():
+            bad = ~(miss <= RECOVERY_TOL)
+            raise SimulationError(
+                f"problem.model: the noise cannot be recovered from the states: {int(bad.sum())} of "
+                f"{miss.numel()} transitions are reproduced by no input (worst relative miss "
+                f"{float(miss[bad].nan_to_num(math.inf).max()):.2g} > {RECOVERY_TOL:g}); the step is not "
+                f"invertible in the input there")
         return u
+
+    def _replay_refine(self, qpos: torch.Tensor, qvel: torch.Tensor, u0: torch.Tensor):
+        """Refine a first guess u0 (k, T, m) of the inputs until one ``mj_step`` from x_t replays
+        x_{t+1}: Gauss–Newton on the step map, u ← u − α J⁺ r, J = ∂x_{t+1}/∂u by forward
+        differences (one batched step per actuator), α halved while the replay residual r does not
+        shrink. Returns (u, miss (k, T)): miss is the larger of the input error estimate
+        ‖J⁺ r‖/(1 + ‖u‖) and the part of the residual no input explains, ‖r − J J⁺ r‖/(1 + ‖x_{t+1}‖)
+        (≈ 1e-13 for a genuine transition, whatever the integrator or constraints)."""
+        k, T, m = u0.shape
+        N = k * T
+        q, v = qpos[:, :T].reshape(N, self.nq), qvel[:, :T].reshape(N, self.nv)
+        x1 = torch.cat([qpos[:, 1:], qvel[:, 1:]], -1).reshape(N, self.n)
+        scale = 1 + x1.abs().amax(-1)
+
+        def replay(idx, u):
+            q1, v1 = self.step(q[idx], v[idx], u)
+            return torch.cat([q1, v1], -1) - x1[idx]
+
+        def newton(idx, u, r):                          # J⁺ r and J at u (rows idx)
+            J = torch.empty(len(idx), self.n, m, dtype=D)
+            for j in range(m):
+                du = torch.zeros_like(u)
+                du[:, j] = 1e-7 * (1 + u[:, j].abs())
+                J[:, :, j] = (replay(idx, u + du) - r) / du[:, j:j + 1]
+            return (torch.linalg.pinv(J) @ r.unsqueeze(-1)).squeeze(-1), J
+
+        every = torch.arange(N)
+        u = u0.reshape(N, m).clone()
+        r = replay(every, u)
+        step, J = newton(every, u, r)
+        u, r, step, J = self._gauss_newton(replay, newton, every, u, r, step, J)
+        miss = self._miss(r, J, step, u, scale)
+        far = (miss > RECOVERY_TOL).nonzero().squeeze(-1)
+        if len(far):
+            # a first guess outside the basin (a constraint switching on inside an RK4 step):
+            # restart from the best of a spread of inputs around it, then Gauss–Newton again
+            # (the residual jumps where a constraint switches on inside a step, and has local minima
+            # that are no solution: a beam search that zooms in, 10 rounds each 1/8 as wide, keeping
+            # the 8 best inputs of each round that lie apart, one per basin)
+            # centred on the first guess and on the middle of the command range, wide enough to
+            # hold every command in the range plus 8 noise s.d.
+            lo, hi = self.ctrl_low, self.ctrl_high
+            bounded = torch.isfinite(lo) & torch.isfinite(hi)
+            mid = torch.where(bounded, (lo + hi) / 2, torch.zeros_like(lo))
+            half = torch.where(bounded, (hi - lo) / 2, torch.zeros_like(lo))
+            if self.u_max is not None:                  # tanh: the applied input is within ±u_max
+                mid, half = torch.zeros_like(lo), self.u_max.clone()
+            first = u0.reshape(N, m)[far]
+            F = len(far)
+            beam = torch.stack([first, mid.expand(F, m)], 1)                  # (F, 2, m)
+            width = (8 * self.noise_std + half + (first - mid).abs().amax(0) / 2).clamp(min=1.0)
+            if m == 1:
+                z = torch.linspace(-1, 1, 65, dtype=D)[:, None]
+            else:
+                z = torch.rand(256, m, generator=torch.Generator().manual_seed(0), dtype=D) * 2 - 1
+            for _ in range(10):
+                tries = (beam[:, :, None, :] + z[None, None] * width).reshape(F, -1, m)   # (F, B·Z, m)
+                Z = tries.shape[1]
+                norms = replay(far.repeat_interleave(Z), tries.reshape(F * Z, m)).norm(dim=-1).reshape(F, Z)
+                beam = torch.stack([_apart(tries[f], norms[f], width / 16, 8) for f in range(F)])
+                width = width / 8
+            best = beam[:, 0]
+            r_f = replay(far, best)
+            s_f, J_f = newton(far, best, r_f)
+            u_f, r_f, s_f, J_f = self._gauss_newton(replay, newton, far, best, r_f, s_f, J_f)
+            better = self._miss(r_f, J_f, s_f, u_f, scale[far]) < miss[far]
+            far = far[better]
+            u[far], r[far], step[far], J[far] = u_f[better], r_f[better], s_f[better], J_f[better]
+            miss = self._miss(r, J, step, u, scale)
+        return u.reshape(k, T, m), miss.reshape(k, T)
+
+    @staticmethod
+    def _miss(r, J, step, u, scale):
+        unexplained = (r - (J @ step.unsqueeze(-1)).squeeze(-1)).abs().amax(-1) / scale
+        return torch.maximum(step.abs().amax(-1) / (1 + u.abs().amax(-1)), unexplained)
+
+    @staticmethod
+    def _gauss_newton(replay, newton, rows, u, r, step, J):
+        """Damped Gauss–Newton iterations on the given rows (indices into the transitions) until the
+        step is at rounding or stops reducing the replay residual. u, r, step, J: the rows' values."""
+        small = lambda st, uu: st.abs().amax(-1) <= 1e-12 * (1 + uu.abs().amax(-1))
+        todo = ~small(step, u)
+        for _ in range(RECOVERY_ITERATIONS):
+            if not todo.any():
+                break
+            idx = todo.nonzero().squeeze(-1)
+            norm = r[idx].norm(dim=-1)
+            moved = torch.zeros(len(idx), dtype=torch.bool)
+            for h in range(4):                          # backtracking: full step, then halves
+                pend = (~moved).nonzero().squeeze(-1)
+                i = idx[pend]
+                u_try = u[i] - step[i] / 2 ** h
+                r_try = replay(rows[i], u_try)
+                ok = r_try.norm(dim=-1) < norm[pend]
+                u[i[ok]], r[i[ok]] = u_try[ok], r_try[ok]
+                moved[pend[ok]] = True
+                if moved.all():
+                    break
+            todo[idx[~moved]] = False                   # no progress: at the solver's noise floor
+            idx = idx[moved]
+            if len(idx):
+                step[idx], J[idx] = newton(rows[idx], u[idx], r[idx])
+                todo[idx] = ~small(step[idx], u[idx])
+        return u, r, step, J
 
     def recover_noise(self, traj: MJTrajectory) -> torch.Tensor:
         """ε_t (k, T, m) = unapply(u_t) − u_c(x_t, t), u_t recovered from the states."""
