@@ -607,7 +607,7 @@ class MuJoCoNMDP:
             # a first guess outside the basin (a constraint switching on inside an RK4 step):
             # restart from the best of a spread of inputs around it, then Gauss–Newton again
             # (the residual jumps where a constraint switches on inside a step, and has local minima
-            # that are no solution: a beam search that zooms in, 10 rounds each 1/8 as wide, keeping
+            # that are no solution: a beam search that zooms in, 4 rounds each 1/8 as wide, keeping
             # the 8 best inputs of each round that lie apart, one per basin)
             # centred on the first guess and on the middle of the command range, wide enough to
             # hold every command in the range plus 8 noise s.d.
@@ -625,19 +625,24 @@ class MuJoCoNMDP:
                 z = torch.linspace(-1, 1, 65, dtype=D)[:, None]
             else:
                 z = torch.rand(256, m, generator=torch.Generator().manual_seed(0), dtype=D) * 2 - 1
-            for _ in range(10):
+            for _ in range(4):
                 tries = (beam[:, :, None, :] + z[None, None] * width).reshape(F, -1, m)   # (F, B·Z, m)
                 Z = tries.shape[1]
                 norms = replay(far.repeat_interleave(Z), tries.reshape(F * Z, m)).norm(dim=-1).reshape(F, Z)
                 beam = torch.stack([_apart(tries[f], norms[f], width / 16, 8) for f in range(F)])
                 width = width / 8
-            best = beam[:, 0]
-            r_f = replay(far, best)
-            s_f, J_f = newton(far, best, r_f)
-            u_f, r_f, s_f, J_f = self._gauss_newton(replay, newton, far, best, r_f, s_f, J_f)
-            better = self._miss(r_f, J_f, s_f, u_f, scale[far]) < miss[far]
-            far = far[better]
-            u[far], r[far], step[far], J[far] = u_f[better], r_f[better], s_f[better], J_f[better]
+            # then Gauss–Newton from each of the beam's inputs; the best per transition wins
+            B = beam.shape[1]
+            rows = far.repeat_interleave(B)
+            start = beam.reshape(F * B, m)
+            r_f = replay(rows, start)
+            s_f, J_f = newton(rows, start, r_f)
+            u_f, r_f, s_f, J_f = self._gauss_newton(replay, newton, rows, start, r_f, s_f, J_f)
+            miss_f = self._miss(r_f, J_f, s_f, u_f, scale[rows]).reshape(F, B)
+            pick = torch.arange(F) * B + miss_f.argmin(-1)
+            better = miss_f.amin(-1) < miss[far]
+            far, pick = far[better], pick[better]
+            u[far], r[far], step[far], J[far] = u_f[pick], r_f[pick], s_f[pick], J_f[pick]
             miss = self._miss(r, J, step, u, scale)
         return u.reshape(k, T, m), miss.reshape(k, T)
 
