@@ -156,3 +156,23 @@ def test_a_dm_control_style_model_trains_through_the_cli(tmp_path):
     assert r.returncode == 0, r.stderr
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["iterations"] == 4 and np.isfinite(metrics["noiseless_cost"])
+
+
+def test_only_periodic_hinges_are_wrapped_by_the_lmdp(tmp_path):
+    """Wrapping a hinge with a limit, a spring or a position servo by 2π would change its dynamics."""
+    from nmdp_torch.problems.mujoco_lmdp import MuJoCoLMDP
+    xml = """<mujoco><option timestep="0.01"><flag contact="disable"/></option><worldbody>
+    <body><joint name="free" type="hinge" axis="0 1 0"/><geom type="capsule" fromto="0 0 0 0 0 -.3" size=".02" mass=".2"/>
+    <body pos="0 0 -.3"><joint name="spring" type="hinge" axis="0 1 0" stiffness="2"/>
+    <geom type="capsule" fromto="0 0 0 0 0 -.3" size=".02" mass=".2"/>
+    <body pos="0 0 -.3"><joint name="limit" type="hinge" axis="0 1 0" range="-4 4" limited="true"/>
+    <geom type="capsule" fromto="0 0 0 0 0 -.3" size=".02" mass=".2"/>
+    <body pos="0 0 -.3"><joint name="servo" type="hinge" axis="0 1 0"/>
+    <geom type="capsule" fromto="0 0 0 0 0 -.3" size=".02" mass=".2"/></body></body></body></body></worldbody>
+    <actuator><motor joint="free"/><position joint="servo" kp="3"/></actuator></mujoco>"""
+    path = tmp_path / "chain.xml"
+    path.write_text(xml)
+    p = MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=5)
+    assert p.hinge.tolist() == [True] * 4 and p.periodic.tolist() == [True, False, False, False]
+    lmdp = MuJoCoLMDP(load_mjcf(str(path)), lambda q, v: (q ** 2).sum(-1), sigma0=0.3)
+    assert lmdp.hinge[:4].tolist() == [True, False, False, False]

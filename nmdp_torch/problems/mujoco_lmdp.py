@@ -4,7 +4,9 @@ The world (``problem=mujoco_lmdp``, and the shipped configs ``problem=cartpole_l
 
 * state x = (qpos, qvel) of an MJCF model of hinge and slide joints (the models
   :func:`~nmdp_torch.problems.mujoco_nmdp.check_model` accepts); hinge angles are wrapped into
-  [−π, π) after every step (the observation sees them through cos/sin, so nothing is lost);
+  [−π, π) after every step where the dynamics are 2π-periodic in them (no range limit, spring,
+  joint equality, tendon or position servo on that hinge: ``MuJoCoNMDP.periodic``); the
+  observation sees them through cos/sin, so nothing is lost;
 * **passive dynamics** P0(x'|x): one MuJoCo step with **zero command** and actuator noise
   ε ~ N(0, diag(σ0²)/dt), one σ0 per actuator (m = the number of actuators, m ≤ nv);
 * per-step cost q(x) + KL(Π(·|x) ‖ P0(·|x)), q the user's ``q(qpos, qvel)`` (a state-cost *per
@@ -98,7 +100,8 @@ class MuJoCoLMDP:
         self.vel_scale = float(vel_scale)
         self.q_fn, self.terminal_fn, self.terminal_cost_fn = q, terminal, terminal_cost
         self.start = torch.cat([self.sim.init_qpos, self.sim.init_qvel])
-        self.hinge = torch.cat([self.sim.hinge, torch.zeros(self.nv, dtype=torch.bool)])
+        # wrapped into (−π, π]: the 2π-periodic hinge angles (a limit, spring or servo is not periodic)
+        self.hinge = torch.cat([self.sim.periodic, torch.zeros(self.nv, dtype=torch.bool)])
         self._check_functions()
 
     def _check_functions(self) -> None:

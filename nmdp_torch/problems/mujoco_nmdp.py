@@ -319,6 +319,7 @@ class MuJoCoNMDP:
         self.init_qvel = self._init(init_qvel, np.zeros(self.nv), self.nv, "problem.init_qvel")
         self.cost_fn, self.terminal_fn = cost, terminal_cost
         self.hinge = self._hinge_mask()
+        self.periodic = self._periodic_mask()          # the angles an LMDP may wrap into (−π, π]
         # the simulator
         self.nthread = int(nthread)
         self._pool = mujoco.rollout.Rollout(nthread=self.nthread)
@@ -352,6 +353,29 @@ class MuJoCoNMDP:
         for j in range(self.model.njnt):
             if self.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
                 mask[self.model.jnt_qposadr[j]] = True
+        return mask
+
+    def _periodic_mask(self) -> torch.Tensor:
+        """qpos entries whose dynamics are 2π-periodic, so that wrapping them changes nothing: hinge
+        angles with no range limit, no spring, in no joint equality or tendon, and driven by no
+        actuator whose force depends on its length (a position servo)."""
+        model = self.model
+        coupled = set()
+        for e in range(model.neq):
+            if model.eq_type[e] == mujoco.mjtEq.mjEQ_JOINT:
+                coupled |= {int(model.eq_obj1id[e]), int(model.eq_obj2id[e])}
+        for w in range(model.nwrap):
+            if model.wrap_type[w] == mujoco.mjtWrap.mjWRAP_JOINT:
+                coupled.add(int(model.wrap_objid[w]))
+        for a in range(model.nu):
+            if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT and (
+                    model.actuator_biasprm[a, 1] != 0 or model.actuator_gainprm[a, 1] != 0):
+                coupled.add(int(model.actuator_trnid[a, 0]))
+        mask = torch.zeros(self.nq, dtype=torch.bool)
+        for j in range(model.njnt):
+            if (model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and not model.jnt_limited[j]
+                    and model.jnt_stiffness[j] == 0 and j not in coupled):
+                mask[model.jnt_qposadr[j]] = True
         return mask
 
     def _input_matrix(self) -> torch.Tensor:
