@@ -79,3 +79,24 @@ def test_mujoco_tasks_benchmark_quick_smoke(tmp_path):
     assert {row["algo"] for row in res["rows"]} == {"gauss_newton", "ppo"} and res["versus_ppo"]
     assert res["rows"][0]["reference"] is None            # horizon 20: not the cached settings
     assert (tmp_path / "mt.png").exists()
+
+
+def test_rk4_model_with_limits_gets_its_derivatives_and_an_optimum(tmp_path):
+    """mjd_transitionFD refuses RK4: trajopt's own central differences take over (the adjoint
+    gradient they give matches finite differences of the replayed cost), and iLQR improves."""
+    from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP, load_mjcf
+    from test_mujoco_verified_recovery import RK4_CARTPOLE
+    path = tmp_path / "rk4.xml"
+    path.write_text(RK4_CARTPOLE)
+    cost = lambda q, v, u: 10 * (1 - torch.cos(q[..., 1])) + q[..., 0] ** 2 + 0.01 * u[..., 0] ** 2
+    p = MuJoCoNMDP(load_mjcf(str(path)), cost, horizon=20, sigma=0.3, init_qpos=[0.0, 0.4])
+    c = np.random.default_rng(1).uniform(-1, 1, (20, 1))
+    S, g = shooting_gradient(p, c)
+    for t in (0, 9, 19):
+        e = np.zeros_like(c)
+        e[t, 0] = 1e-6
+        fd = (shooting_gradient(p, c + e)[0] - shooting_gradient(p, c - e)[0]) / 2e-6
+        assert g[t, 0] == pytest.approx(fd, rel=1e-4, abs=1e-7)
+    S0 = float(p.open_loop_cost(torch.zeros(1, 20, 1, dtype=torch.float64))[0])
+    S1, c1, _ = ilqr(p, np.full((20, 1), 0.5), iterations=30)
+    assert S1 < S0 and S1 == pytest.approx(float(p.open_loop_cost(torch.tensor(c1).unsqueeze(0))[0]), abs=1e-10)

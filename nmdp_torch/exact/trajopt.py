@@ -55,7 +55,7 @@ def shooting_gradient(problem: MuJoCoNMDP, commands: np.ndarray, eps: float = 1e
     un = u.numpy()
     for t in range(T):
         d.ctrl[:] = un[t]
-        mujoco.mjd_transitionFD(model, d, eps, True, A[t], B[t], None, None)
+        transition_derivatives(model, d, eps, A[t], B[t])
         mujoco.mj_step(model, d)
         qpos[t + 1], qvel[t + 1] = d.qpos, d.qvel
     q = torch.tensor(qpos, dtype=D, requires_grad=True)
@@ -95,6 +95,44 @@ class _Squash:
         return np.where(self.bounded, np.arctanh(z), c)
 
 
+def transition_derivatives(model, d, eps: float, A: np.ndarray, B: np.ndarray) -> None:
+    """A = ∂x'/∂x, B = ∂x'/∂u of one mj_step at d's state and ctrl: MuJoCo's ``mjd_transitionFD``
+    (centred), or our own central differences under RK4, which it refuses."""
+    if model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+        _transition_fd_rk4(model, d, eps, A, B)
+    else:
+        mujoco.mjd_transitionFD(model, d, eps, True, A, B, None, None)
+
+
+def _transition_fd_rk4(model, d, eps: float, A: np.ndarray, B: np.ndarray) -> None:
+    """A = ∂x'/∂x, B = ∂x'/∂u of one mj_step by central differences (``mjd_transitionFD`` refuses
+    RK4). Hinge and slide joints only (the problem layer's models), so qpos is its own tangent."""
+    full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+    saved = np.empty(mujoco.mj_stateSize(model, full))
+    mujoco.mj_getState(model, d, saved, full)
+    ctrl = d.ctrl.copy()
+    scratch = mujoco.MjData(model)
+    nq, nv = model.nq, model.nv
+
+    def step(dx=None, du=None):
+        mujoco.mj_setState(model, scratch, saved, full)
+        scratch.ctrl[:] = ctrl if du is None else ctrl + du
+        if dx is not None:
+            scratch.qpos[:] += dx[:nq]
+            scratch.qvel[:] += dx[nq:]
+        mujoco.mj_step(model, scratch)
+        return np.concatenate([scratch.qpos, scratch.qvel])
+
+    for i in range(nq + nv):
+        e = np.zeros(nq + nv)
+        e[i] = eps
+        A[:, i] = (step(dx=e) - step(dx=-e)) / (2 * eps)
+    for j in range(model.nu):
+        e = np.zeros(model.nu)
+        e[j] = eps
+        B[:, j] = (step(du=e) - step(du=-e)) / (2 * eps)
+
+
 def _rollout(problem: MuJoCoNMDP, d, w, sq, derivatives: bool, x_ref=None, K=None, eps: float = 1e-6):
     """Simulate T steps from the start with commands c(w_t) (+ K_t (x_t − x_ref_t) if given);
     returns states (T+1, n), the w used (T, m), and A, B (w.r.t. the applied input) if asked."""
@@ -114,7 +152,7 @@ def _rollout(problem: MuJoCoNMDP, d, w, sq, derivatives: bool, x_ref=None, K=Non
         c = torch.as_tensor(sq.c(ws[t]), dtype=D)
         d.ctrl[:] = problem.apply(c).numpy()
         if derivatives:
-            mujoco.mjd_transitionFD(model, d, eps, True, A[t], B[t], None, None)
+            transition_derivatives(model, d, eps, A[t], B[t])
         mujoco.mj_step(model, d)
         x[t + 1, :nq], x[t + 1, nq:] = d.qpos, d.qvel
     return x, ws, A, B
