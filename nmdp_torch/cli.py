@@ -95,6 +95,35 @@ def _check_same_groups(cfg: DictConfig, saved: DictConfig) -> None:
         raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
 
 
+def _absolute(value):
+    """A user file named relative to the working directory (``path/model.xml``, ``costs.py:fn``),
+    made absolute, so that the checkpoint evaluates and resumes from any directory; shipped names
+    and ``package.module:fn`` are left as they are."""
+    if not isinstance(value, str) or not value:
+        return value
+    head, colon, fn = value.rpartition(":")
+    if colon and head.endswith(".py") and os.path.isfile(head) and not os.path.isabs(head):
+        return f"{os.path.abspath(head)}:{fn}"
+    if (not os.path.isabs(value) and os.path.isfile(value)
+            and (os.sep in value or os.path.splitext(value)[1])):
+        return os.path.abspath(value)
+    return value
+
+
+def _absolute_user_files(cfg: DictConfig, overrides: list[str]) -> list[str]:
+    """cfg.problem's file names made absolute in place; the overrides likewise (they are what a
+    resumed run is composed from)."""
+    for key, value in cfg.problem.items():
+        new = _absolute(value)
+        if new != value:
+            cfg.problem[key] = new
+    out = []
+    for o in overrides:
+        key, eq, value = o.partition("=")
+        out.append(f"{key}={_absolute(value)}" if eq and key.lstrip("+~").startswith("problem.") else o)
+    return out
+
+
 def _setup(cfg: DictConfig) -> None:
     torch.set_num_threads(max(1, int(cfg.num_threads)))
     seed_everything(int(cfg.seed))
@@ -116,6 +145,7 @@ def run_train(cfg: DictConfig) -> dict:
         ckpt = None
         # train.py put the checkpoint's overrides first (resume_argv), so cfg is the resumed run's
         overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]
+        overrides = _absolute_user_files(cfg, overrides)
         if cfg.resume:
             ckpt = load_checkpoint(cfg.resume)
             _check_same_groups(cfg, OmegaConf.create(ckpt["config"]))

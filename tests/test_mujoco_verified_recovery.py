@@ -176,3 +176,24 @@ def test_only_periodic_hinges_are_wrapped_by_the_lmdp(tmp_path):
     assert p.hinge.tolist() == [True] * 4 and p.periodic.tolist() == [True, False, False, False]
     lmdp = MuJoCoLMDP(load_mjcf(str(path)), lambda q, v: (q ** 2).sum(-1), sigma0=0.3)
     assert lmdp.hinge[:4].tolist() == [True, False, False, False]
+
+
+def test_relative_user_files_are_stored_absolute_so_a_checkpoint_evaluates_anywhere(tmp_path):
+    from conftest import run_cli
+    work = tmp_path / "work"
+    (work / "models").mkdir(parents=True)
+    (work / "models" / "cart.xml").write_text(RK4_CARTPOLE)
+    (work / "costs.py").write_text("def c(q, v, u):\n    return (q ** 2).sum(-1) + 0.01 * (u ** 2).sum(-1)\n")
+    run = tmp_path / "run"
+    r = run_cli("train.py", "problem=mujoco", "problem.model=models/cart.xml", "problem.cost=costs.py:c",
+                "problem.horizon=10", "algo.iterations=1", "algo.num_rollouts=4", "algo.ls_rollouts=2",
+                f"hydra.run.dir={run}", cwd=str(work))
+    assert r.returncode == 0, r.stderr
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    r = run_cli("evaluate.py", f"checkpoint={run / 'checkpoint.pt'}", "num_rollouts=4",
+                f"hydra.run.dir={tmp_path / 'eval'}", cwd=str(elsewhere))
+    assert r.returncode == 0, r.stderr
+    r = run_cli("train.py", f"resume={run / 'checkpoint.pt'}", "algo.iterations=2",
+                f"hydra.run.dir={tmp_path / 'resumed'}", cwd=str(elsewhere))
+    assert r.returncode == 0, r.stderr
