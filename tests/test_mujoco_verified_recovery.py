@@ -124,6 +124,12 @@ def test_what_cannot_be_recovered_is_refused_in_one_line(tmp_path):
         with pytest.raises(UserError, match=match) as e:
             problem(tmp_path, xml, f"case{i}")
         assert "\n" not in str(e.value)
+    # every integrator MuJoCo has is recovered (RK4 by replay); one it may add later is refused
+    model = load_mjcf("cartpole")
+    model.opt.integrator = 9
+    with pytest.raises(UserError, match=r"integrator #9 is not supported") as e:
+        MuJoCoNMDP(model, lambda q, v, u: q.sum(-1), horizon=5)
+    assert "\n" not in str(e.value)
 
 
 def test_the_first_guess_far_outside_the_basin_is_found(tmp_path):
