@@ -368,8 +368,11 @@ def projected_gradient(problem: MuJoCoNMDP, controls) -> float:
 
 
 # ---------------------------------------------------------------------- the cache
-def reference_path(model_name: str) -> str:
-    return str(resources.files("nmdp_torch") / "assets" / "mujoco" / f"{model_name}_reference.json")
+def reference_path(model_name: str, actuator: str = "linear") -> str:
+    """Where the reference of a shipped model ships: ``<model>_reference.json``, and
+    ``<model>_<actuator>_reference.json`` for another actuator (the tanh motor's optimum differs)."""
+    tag = "" if actuator == "linear" else f"_{actuator}"
+    return str(resources.files("nmdp_torch") / "assets" / "mujoco" / f"{model_name}{tag}_reference.json")
 
 
 def _same(a, b) -> bool:
@@ -385,7 +388,7 @@ def _same(a, b) -> bool:
 
 def load_reference(problem: MuJoCoNMDP, path: Optional[str] = None) -> Optional[dict]:
     """The cached reference of this problem if its settings match, else None."""
-    path = path or reference_path(problem.model_name)
+    path = path or reference_path(problem.model_name, problem.actuator)
     if not os.path.isfile(path):
         return None
     with open(path) as f:
@@ -426,7 +429,7 @@ def main(argv=None) -> None:
         ref = merge(problem, refs)
     else:
         ref = optimise(problem, starts=args.starts, seed=args.seed, maxiter=args.maxiter, progress=True)
-    out = args.out or reference_path(problem.model_name)
+    out = args.out or reference_path(problem.model_name, problem.actuator)
     with open(out, "w") as f:
         json.dump(ref, f, indent=1)
     print(f"J* = {ref['J_star']:.6f} (optimiser {ref['J_optimiser']:.6f}), {ref['distinct_optima']} distinct optima "
