@@ -373,10 +373,9 @@ class FiniteHorizonTrainer(Trainer):
 
 def load_problem_reference(problem_cfg, problem: MuJoCoNMDP) -> dict | None:
     """The known optimum of the noiseless cost: the pendulum's DP reference, or a shipped
-    trajectory-optimisation reference (:mod:`nmdp_torch.exact.trajopt`) of matching settings."""
-    if problem.name == "pendulum":
-        if problem.actuator != "linear":
-            return None
+    trajectory-optimisation reference (:mod:`nmdp_torch.exact.trajopt`) of matching settings
+    (the tanh pendulum's too: the DP is for the linear motor)."""
+    if problem.name == "pendulum" and problem.actuator == "linear":
         from ..exact.pendulum_dp import load_reference
         from ..problems.pendulum import PendulumProblem
         return load_reference(PendulumProblem.from_config(problem_cfg))
