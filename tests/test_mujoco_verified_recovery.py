@@ -203,3 +203,20 @@ def test_relative_user_files_are_stored_absolute_so_a_checkpoint_evaluates_anywh
     r = run_cli("train.py", f"resume={run / 'checkpoint.pt'}", "algo.iterations=2",
                 f"hydra.run.dir={tmp_path / 'resumed'}", cwd=str(elsewhere))
     assert r.returncode == 0, r.stderr
+
+
+def test_a_cost_that_writes_its_inputs_or_is_negative_under_gauss_newton_is_refused(tmp_path):
+    def writes(q, v, u):
+        q[..., 0] = 0.0                           # would corrupt the trajectory's own states
+        return (q ** 2).sum(-1)
+    with pytest.raises(UserError, match="modifies its input qpos in place") as e:
+        MuJoCoNMDP(load_mjcf("cartpole"), writes, horizon=5)
+    assert "\n" not in str(e.value)
+    from test_finite_horizon_trainer import compose_task
+    from nmdp_torch.trainers import build_trainer
+    (tmp_path / "neg.py").write_text("def neg(q, v, u):\n    return -(q ** 2).sum(-1) - 1\n")
+    trainer = build_trainer(compose_task("cartpole", f"problem.cost={tmp_path / 'neg.py'}:neg", "problem.horizon=10",
+                                         "algo.num_rollouts=6", "algo.ls_rollouts=2"), str(tmp_path))
+    with pytest.raises(UserError, match=r"algo=gauss_newton needs a path cost S\(X\) >= 0") as e:
+        trainer.train_step(1)
+    assert "\n" not in str(e.value)

@@ -209,11 +209,16 @@ def check_user_function(what: str, fn: Callable, args: tuple, boolean: bool = Fa
     :class:`UserError` if it fails, returns another shape, non-finite values, or (``boolean``)
     not a bool tensor; else its output."""
     names = ("qpos", "qvel", "ctrl")[:len(args)]
+    versions = [a._version for a in args]
     try:
         out = fn(*args)
     except Exception as e:
         raise UserError(f"{what}: calling it on ({', '.join(names)}) of shape (2, 3, ·) failed: "
                         f"{type(e).__name__}: {e}".splitlines()[0]) from None
+    changed = [n for n, a, v in zip(names, args, versions) if a._version != v]
+    if changed:   # the states it is given are the trajectory's own: writing them corrupts the run
+        raise UserError(f"{what}: modifies its input {', '.join(changed)} in place; compute on a copy "
+                        f"(e.g. q = qpos.clone())")
     if not isinstance(out, torch.Tensor) or tuple(out.shape) != (2, 3):
         shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
         raise UserError(f"{what}: must return a tensor of the batch shape (2, 3) for inputs of "

@@ -155,6 +155,10 @@ class FiniteHorizonTrainer(Trainer):
         # small), so each rank solves the same system and gets the same step
         distributed.all_reduce_mean([g])
         scores, costs = distributed.all_gather_cat(scores), distributed.all_gather_cat(batch.cost)
+        if (costs < 0).any():
+            raise ConfigError(f"algo=gauss_newton needs a path cost S(X) >= 0 (Theorem 2: H = E[S ∇logΠ ∇logΠᵀ] "
+                              f"is positive semi-definite only then); a rollout cost {float(costs.min()):.4g}: "
+                              f"add a constant to problem.cost (or problem.terminal_cost), or use algo=nmdp_reinforce")
         step, lam = theorem2_gauss_newton_step(scores, costs, g, float(self.cfg.algo.damping))
         return -step, {"damping": lam, "pooled": True}
 
