@@ -15,6 +15,7 @@ from . import config, distributed
 from .checkpoint import load_checkpoint, write_json
 from .config.validate import validate
 from .errors import NonFiniteError, UserError
+from .exact.evaluation import NumericalError
 from .logger import say
 from .seeding import seed_everything
 
@@ -33,8 +34,9 @@ def user_errors(run_dir: str | None = None):
         print(f"error: {e}", file=sys.stderr)
         _remove_if_unused(run_dir)
         sys.exit(2)
-    except (NonFiniteError, distributed.OutOfSyncError) as e:
-        say(f"error: {e}")        # kept in the run's log: the run folder has a story to tell
+    except (NonFiniteError, NumericalError, distributed.OutOfSyncError) as e:
+        # kept in the run's log: the run folder has a story to tell (and its last good checkpoint)
+        say(f"error: {e}")
         sys.exit(1)
 
 

@@ -90,3 +90,26 @@ def test_without_the_trap_guards_the_trap_is_reached_and_valued_honestly(tmp_pat
     train(tmp_path, "seed=1", "algo.min_escape=null", "algo.max_objective_ratio=null", "algo.iterations=12")
     J, gap = _logged(tmp_path, "objective"), _logged(tmp_path, "relative_gap")
     assert max(J) > 1e3 and min(gap) >= -1e-12
+
+
+@pytest.mark.parametrize("form", ["fe", "ihd", "ih"])
+def test_a_state_costing_1e12_does_not_stall_or_trap_the_trainer(tmp_path, form):
+    """A 50-state ring with one absorbing state and one state of cost 1e12: the sampled
+    gradient is ~1e12, so the natural step needs ~40 halvings to enter the trust region (it used
+    to stop at 20 and take the too-long step unchecked: on the average cost it made a state never
+    return, and the next exact evaluation raised; on IHD it ended 18 × J*)."""
+    import numpy as np
+    import scipy.sparse as sp
+    n = 50
+    P = sp.lil_matrix((n, n))
+    P[0, 0] = 1.0
+    for i in range(1, n):
+        P[i, i - 1], P[i, (i + 1) % n], P[i, i] = 0.4, 0.4, 0.2
+    P = P.tocsr()
+    q = np.linspace(0.1, 1.0, n)
+    q[9] = 1e12
+    path = tmp_path / "ring.npz"
+    np.savez(path, P0_indptr=P.indptr, P0_indices=P.indices, P0_data=P.data, q=q, mu0=np.full(n, 1 / n),
+             terminal=np.arange(n) == 0)
+    m = train(tmp_path, "problem=lmdp_file", f"problem.path={path}", f"formulation={form}", "algo.iterations=5")
+    assert m["relative_gap"] < 1e-6

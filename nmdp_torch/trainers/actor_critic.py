@@ -255,7 +255,10 @@ class ActorCriticTrainer(Trainer):
             with torch.no_grad():
                 for p, p0, d in zip(self.params, start, direction):
                     p.copy_(p0 - eta * d)
-            J_new = self.exact_objective()
+            try:
+                J_new = self.exact_objective()
+            except NumericalError:      # e.g. a step that breaks the average cost's unichain: refuse it
+                J_new = math.inf
             if J_new <= J - c1 * eta * slope:
                 return eta, J_new
             eta *= 0.5
@@ -389,24 +392,29 @@ def trust_region_step(params: list[torch.Tensor], direction: list[torch.Tensor],
     """θ ← θ − η d, halving η until ``step_kl()`` (the mean KL of the step) is at most
     ``max_kl`` (a TRPO-style trust region: one bad critic fit cannot throw the policy far)
     and ``refuse()`` (a trap check, if given) has no objection. Returns the step size taken;
-    0 (the policy unchanged) if every step was refused."""
+    0 (the policy unchanged) if every step was refused or none got inside the trust region.
+
+    ``max_halvings`` bounds the trap checks (each may be an exact evaluation); the KL test is
+    cheap, and a direction of any size (costs of 1e12 give gradients of 1e12) is halved until it
+    passes, up to 2^-200."""
     start = [p.detach().clone() for p in params]
-    refused = False
-    for k in range(max_halvings):
+    checks = 0
+    for k in range(200):
         eta = eta if k == 0 else 0.5 * eta
         with torch.no_grad():
             for p, p0, d in zip(params, start, direction):
                 p.copy_(p0 - eta * d)
         if max_kl is None or step_kl() <= max_kl:
-            refused = refuse is not None and refuse()
-            if not refused:
+            if refuse is None or not refuse():
                 return eta
-    if refused:   # the smallest step still walks into a trap: stay
-        with torch.no_grad():
-            for p, p0 in zip(params, start):
-                p.copy_(p0)
-        return 0.0
-    return eta
+            checks += 1
+            if checks >= max_halvings:
+                break
+    # the smallest step still walks into a trap, or leaves the trust region: stay
+    with torch.no_grad():
+        for p, p0 in zip(params, start):
+            p.copy_(p0)
+    return 0.0
 
 
 def monte_carlo_objective(problem, traj: Trajectories, log_pi: torch.Tensor, formulation: Formulation | str,
