@@ -53,6 +53,7 @@ from hydra import compose, initialize_config_dir
 from nmdp_torch import config
 from nmdp_torch.trainers import build_trainer
 mode, iters, seed, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+EVAL_STEPS = 12
 extra = sys.argv[5:]
 config.register()
 with initialize_config_dir(config_dir=os.path.join(os.getcwd(), "conf"), version_base=None):
@@ -88,6 +89,20 @@ if mode == "profile":
     res = {"per_iteration_s": total / iters, "per_iteration_cpu_s": (time.process_time() - c0) / iters,
            **{k: v / iters for k, v in T.items()}}
     res["other"] = res["per_iteration_s"] - sum(v for k, v in T.items()) / iters
+    # the final Monte Carlo evaluation: EVAL_STEPS of its steps (all its rollouts, its scheme and
+    # candidates, the trained policy), extrapolated to its horizon
+    from nmdp_torch.config import value
+    from nmdp_torch.seeding import generator
+    from nmdp_torch.rollouts.candidates import sample_candidate_trajectories
+    a = cfg.algo
+    horizon = C.evaluation_horizon(trainer.formulation, None, int(a.eval_burn_in))
+    t0, c0 = time.perf_counter(), time.process_time()
+    sample_candidate_trajectories(trainer.problem, trainer.policy, int(a.eval_rollouts), EVAL_STEPS,
+                                  trainer.formulation, value(a.eval_scheme), int(a.eval_candidates),
+                                  generator(0, "eval", 0), keep_candidates=False)
+    res.update(eval_per_step_s=(time.perf_counter() - t0) / EVAL_STEPS,
+               eval_per_step_cpu_s=(time.process_time() - c0) / EVAL_STEPS, eval_horizon=horizon)
+    res["final_evaluation_estimate_cpu_s"] = res["eval_per_step_cpu_s"] * horizon
 else:
     stamps, cpu = [], []
     def logged(tr, iteration, s):
@@ -104,6 +119,9 @@ else:
            "final_evaluation_s": t_end - stamps[-1], "run_s": t_end - t_start,
            "objective": m["objective"], "objective_stderr": m["objective_stderr"],
            "optimum_discretised": m["optimum_discretised"], "relative_gap": m["relative_gap"]}
+step = getattr(trainer.problem, "candidate_step", None)       # the affine candidate path (new code)
+if step is not None:
+    res.update(step.stats())
 json.dump(res, open(out, "w"))
 '''
 
@@ -162,25 +180,35 @@ def main() -> None:
                 result["profile"].append({"side": side, "repeat": rep, "load_before": before,
                                           "load_after": load(), **res})
                 print(f"  profile {side} #{rep}: {res['per_iteration_s']:.2f} s/iteration", file=sys.stderr)
-        print(table(result["profile"], ["side", "repeat", "per_iteration_s", "rollouts", "critic_fit",
-                                        "critic_values_at_candidates", "theorem8_gradient", "natural_cg",
-                                        "trust_region", "other", "load_before"]))
+        print(table(result["profile"], ["side", "repeat", "per_iteration_s", "per_iteration_cpu_s", "rollouts",
+                                        "critic_fit", "critic_values_at_candidates", "theorem8_gradient",
+                                        "natural_cg", "trust_region", "other", "eval_per_step_cpu_s",
+                                        "final_evaluation_estimate_cpu_s", "load_before"]))
         write_results(args.name, result)
     if not args.profile_only:
         before = load()
         t0 = time.time()
         procs = {side: launch(code, "run", args.iterations, args.seed, extra, args.log)
                  for side, (code, extra) in sides.items()}
+        loads, done_at = [], {}                      # the 1-minute load while the runs share the machine
+        while len(done_at) < len(procs):
+            loads.append(os.getloadavg()[0])
+            for side, (p, _) in procs.items():
+                if side not in done_at and p.poll() is not None:
+                    done_at[side] = time.time() - t0
+            time.sleep(5)
+        result["runs_load_1min"] = {"min": min(loads), "mean": sum(loads) / len(loads), "max": max(loads)} if loads else None
         for side, (proc, out) in procs.items():
             result["runs"][side] = finish(proc, out, f"run {side}")
-            result["runs"][side]["finished_after_s"] = time.time() - t0
+            result["runs"][side]["finished_after_s"] = done_at[side]
             print(f"  run {side} done: {result['runs'][side]['run_s']:.0f} s", file=sys.stderr)
         result["runs_load_before"], result["runs_load_after"] = before, load()
         o, n = result["runs"]["old"], result["runs"]["new"]
         result["speedup"] = {k: o[k] / n[k] for k in ("per_iteration_s", "train_s", "final_evaluation_s", "run_s",
                                                      "train_cpu_s", "final_evaluation_cpu_s", "run_cpu_s") if k in o and k in n}
         rows = [{"side": s, **{k: r[k] for k in ("iterations", "per_iteration_s", "train_s", "final_evaluation_s",
-                                                 "run_s", "objective", "objective_stderr", "relative_gap")}}
+                                                 "run_s", "train_cpu_s", "final_evaluation_cpu_s", "run_cpu_s",
+                                                 "objective", "objective_stderr", "relative_gap")}}
                 for s, r in result["runs"].items()]
         print(table(rows, list(rows[0])))
         print("speed-up (old / new):", {k: round(v, 2) for k, v in result["speedup"].items()})

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
+from .input_affine import InputAffineStep, input_affine_reason
 from .mujoco_nmdp import MuJoCoNMDP, _opt_list, _per_actuator, check_user_function, load_function, load_mjcf
 from .pendulum import wrap_angle
 from .pendulum_lmdp import SCHEMES, gauss_hermite, noise_cells, normal_in_cells
@@ -80,7 +81,8 @@ class MuJoCoLMDP:
     def __init__(self, model, q: Callable, *, sigma0=1.0, terminal: Optional[Callable] = None,
                  terminal_cost: Optional[Callable] = None, init_qpos=None, init_qvel=None,
                  vel_scale: float = 8.0, dt: Optional[float] = None, nthread: int = 0,
-                 name: str = "mujoco_lmdp", model_name: str = "model", cost_name: str = ""):
+                 name: str = "mujoco_lmdp", model_name: str = "model", cost_name: str = "",
+                 affine: bool = True):
         if not vel_scale > 0:
             raise ConfigError(f"problem.vel_scale must be positive, got {vel_scale}")
         zero_cost = lambda qpos, qvel, ctrl: torch.zeros(qpos.shape[:-1], dtype=D)
@@ -99,6 +101,10 @@ class MuJoCoLMDP:
         self.q_fn, self.terminal_fn, self.terminal_cost_fn = q, terminal, terminal_cost
         self.start = torch.cat([self.sim.init_qpos, self.sim.init_qvel])
         self.hinge = torch.cat([self.sim.hinge, torch.zeros(self.nv, dtype=torch.bool)])
+        # candidates from 1 + m MuJoCo steps per state where the step is affine in the input (MATH.md §7a)
+        self.candidate_step = InputAffineStep(
+            self._raw_step, self.nq, self.nv, self.m, self.dt, self.noise_std,
+            reason=input_affine_reason(self.sim.model, self.sim.actuator) if affine else "affine=False")
         self._check_functions()
 
     def _check_functions(self) -> None:
@@ -148,11 +154,17 @@ class MuJoCoLMDP:
         (for m = 1 a trailing actuator axis may be left out) → (..., n), hinge angles wrapped."""
         shape = states.shape[:-1]
         u = noise.reshape(*shape, self.m) if noise.shape != (*shape, self.m) else noise
-        x = states.reshape(-1, self.n)
-        qpos, qvel = self.sim.step(x[:, :self.nq], x[:, self.nq:], u.reshape(-1, self.m))   # diverged: raises
-        out = torch.cat([qpos, qvel], -1)
-        out = torch.where(self.hinge, wrap_angle(out), out)
-        return out.reshape(*shape, self.n)
+        out = self._raw_step(states.reshape(-1, self.n), u.reshape(-1, self.m))
+        return self.wrap(out).reshape(*shape, self.n)
+
+    def _raw_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """(k, n), (k, m) → (k, n), angles not wrapped; a diverged step raises."""
+        qpos, qvel = self.sim.step(x[:, :self.nq], x[:, self.nq:], u)
+        return torch.cat([qpos, qvel], -1)
+
+    def wrap(self, states: torch.Tensor) -> torch.Tensor:
+        """Hinge angles wrapped into [−π, π)."""
+        return torch.where(self.hinge, wrap_angle(states), states)
 
     def initial_states(self, num: int) -> torch.Tensor:
         return self.start.expand(num, self.n).clone()
@@ -180,12 +192,12 @@ class MuJoCoLMDP:
 
     def candidates(self, states: torch.Tensor, scheme: str, M: int,
                    generator: torch.Generator | None = None) -> Successors:
-        """M candidate successors of each of the B states (B, n) through one batched MuJoCo step
-        of B·M states: a :class:`Successors` set with segment b for source b."""
+        """M candidate successors of each of the B states (B, n): a :class:`Successors` set with
+        segment b for source b. One batched MuJoCo step of B·M states, or, where the step is
+        affine in the input, of B·(1 + m) states and a product (:class:`InputAffineStep`)."""
         B = states.shape[0]
         eps, log_base = self.noise_nodes(scheme, M, B, generator)
-        src = states.unsqueeze(1).expand(B, M, self.n)
-        nxt = self.step(src, eps).reshape(B * M, self.n)
+        nxt = self.wrap(self.candidate_step(states, eps)).reshape(B * M, self.n)   # affine where exact
         return Successors(seg=torch.arange(B).repeat_interleave(M), log_base=log_base.reshape(-1), next=nxt,
                           num_sources=B, source=states)
 

@@ -45,6 +45,7 @@ import torch
 
 from ..errors import ConfigError
 from ..formulation import Formulation
+from .input_affine import InputAffineStep, input_affine_reason
 from .pendulum import PendulumSim, features, wrap_angle
 from .successors import Successors
 from .tabular import TabularProblem, make_problem
@@ -60,7 +61,7 @@ class PendulumLMDP:
 
     def __init__(self, dt: float = 0.05, sigma0: float = 2.0, state_cost: float = 0.3,
                  terminal_angle: float = 0.3, terminal_speed: float = 1.0,
-                 alpha0: float = 0.0, omega0: float = 0.0, omega_scale: float = 8.0):
+                 alpha0: float = 0.0, omega0: float = 0.0, omega_scale: float = 8.0, affine: bool = True):
         for name, val in (("sigma0", sigma0), ("terminal_angle", terminal_angle),
                           ("terminal_speed", terminal_speed), ("omega_scale", omega_scale)):
             if not val > 0:
@@ -73,6 +74,10 @@ class PendulumLMDP:
         self.start = torch.tensor([float(alpha0), float(omega0)], dtype=torch.float64)
         self.omega_scale = float(omega_scale)
         self.inertia, self.mgl = self.sim.inertia, self.sim.mgl
+        # candidates from 2 MuJoCo steps per state instead of M: the step is affine in the torque (MATH.md §7a)
+        self.candidate_step = InputAffineStep(
+            self._raw_step, 1, 1, 1, self.dt, self.noise_std,
+            reason=input_affine_reason(self.sim.model) if affine else "affine=False")
 
     @classmethod
     def from_config(cls, cfg) -> "PendulumLMDP":
@@ -121,6 +126,10 @@ class PendulumLMDP:
         a, w = self.sim.step(states[..., 0], states[..., 1], torque)
         return torch.stack([wrap_angle(a), w], -1)
 
+    def _raw_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """(k, 2), (k, 1) → (k, 2), α not wrapped."""
+        return torch.stack(self.sim.step(x[:, 0], x[:, 1], u[:, 0]), -1)
+
     def initial_states(self, num: int) -> torch.Tensor:
         return self.start.expand(num, 2).clone()
 
@@ -143,12 +152,14 @@ class PendulumLMDP:
 
     def candidates(self, states: torch.Tensor, scheme: str, M: int,
                    generator: torch.Generator | None = None) -> Successors:
-        """M candidate successors of each of the B states (B, 2), through one batched MuJoCo
-        step of B·M states: a :class:`Successors` set with segment b for source b."""
+        """M candidate successors of each of the B states (B, 2): a :class:`Successors` set with
+        segment b for source b. Two batched MuJoCo steps per state (zero and unit torque) and a
+        product (:class:`InputAffineStep`, checked against real steps), or B·M steps where that
+        is refused."""
         B = states.shape[0]
         eps, log_base = self.noise_nodes(scheme, M, B, generator)
-        src = states.unsqueeze(1).expand(B, M, 2)
-        nxt = self.step(src, eps).reshape(B * M, 2)
+        raw = self.candidate_step(states, eps.unsqueeze(-1)).reshape(B * M, 2)
+        nxt = torch.stack([wrap_angle(raw[:, 0]), raw[:, 1]], -1)
         seg = torch.arange(B).repeat_interleave(M)
         return Successors(seg=seg, log_base=log_base.reshape(-1), next=nxt, num_sources=B,
                           source=states)
