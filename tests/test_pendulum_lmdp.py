@@ -242,6 +242,8 @@ def test_a_short_training_run_lowers_the_objective(tmp_path):
     on_disk = json.loads((tmp_path / "metrics.json").read_text())
     assert on_disk["optimum_discretised"] == pytest.approx(reference(trainer.problem, "ih", None)["optimum_discretised"])
     assert metrics["objective"] > 0.95 * on_disk["optimum_discretised"]      # cannot beat the optimum
+    steps = on_disk["candidate_steps"]                  # candidates by the affine path (MATH.md §7a)
+    assert steps["affine_refused"] is None and steps["affine_candidate_batches"] > 0 and steps["full_candidate_batches"] == 0
 
 
 TINY = ["problem=pendulum_lmdp", "formulation=fe", "algo.num_trajectories=4", "algo.horizon=20",

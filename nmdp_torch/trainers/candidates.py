@@ -218,7 +218,14 @@ class CandidateActorCriticTrainer(Trainer):
                 "problem": self.problem.name, "candidate_scheme": self.scheme, "candidates": self.M,
                 "reference_grid": None if self.reference is None else self.reference.get("grid"),
                 **mc.get("certificate", {}),     # FE: Ĵ* from the same rollouts (MATH.md §10)
+                "candidate_steps": self.candidate_step_stats(),
                 "evaluation": {k: v for k, v in mc.items() if k not in ("objective", "stderr", "certificate")}}
+
+    def candidate_step_stats(self) -> dict | None:
+        """How the candidates were stepped: batches by the affine path (MATH.md §7a) and by full
+        MuJoCo steps, the largest real-step check error, and why the path was refused (None: it ran)."""
+        step = getattr(self.problem, "candidate_step", None)
+        return None if step is None else step.stats()
 
     # ------------------------------------------------------------------ checkpoints
     def parameters(self) -> list[torch.Tensor]:
