@@ -163,7 +163,8 @@ def test_a_diverged_candidate_is_an_error(name):
     u[1, 5] = float("nan")
     with pytest.raises(SimulationError, match="integration diverged"):
         unchecked(x, u)
-    assert torch.isfinite(unchecked(x, torch.ones(3, 8, m, dtype=D))).all() and n == x.shape[1]
+    sane = unchecked(x, torch.ones(3, 8, m, dtype=D))          # sane inputs still step
+    assert sane.shape == (3, 8, n) and torch.isfinite(sane).all()
 
 
 # ---------------------------------------------------------------------- the trainer

@@ -27,6 +27,7 @@ import torch
 
 from ..errors import SimulationError, UserError
 from ..logger import say
+from .mujoco_nmdp import check_model
 
 D = torch.float64
 #: MuJoCo's mjMAXVAL: a |qpos|, |qvel| or |qacc| beyond it makes mj_step reset the state to qpos0
@@ -42,13 +43,12 @@ def input_affine_reason(model: mujoco.MjModel, actuator: str = "linear") -> Opti
     """None when one step of ``model`` is exactly affine in the applied input (docs/MATH.md §7a),
     else why not (one line). ``actuator="tanh"``: the input passes through u_max tanh(·/u_max)
     first, which is not affine."""
-    from .mujoco_nmdp import check_model        # the constraints and actuators it refuses
     if actuator != "linear":
         return f"problem.actuator={actuator} is not affine in the input"
     if mujoco.mjtIntegrator(model.opt.integrator) not in _AFFINE_INTEGRATORS:
         return f"integrator {mujoco.mjtIntegrator(model.opt.integrator).name[6:]} is not affine in the input"
     try:
-        check_model(model)      # contacts, limits, equality, friction loss, activation, gains, bias
+        check_model(model)      # contacts, limits, equality, friction loss, activation, gains, bias, transmissions
     except UserError as e:
         return str(e)
     if model.actuator_ctrllimited.any() and not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL:
