@@ -14,12 +14,15 @@ default config; *new*: this checkout with its default config. Each runs in its o
 1. **Profile split** (old, then new, alternating ``--profile-repeats`` times): per-iteration
    seconds of the candidate rollouts, the critic fit, the critic's values at the candidates, the
    Theorem 8 gradient, the natural-gradient CG and the trust-region step, after one warm-up
-   iteration.
+   iteration; CPU seconds per iteration; and 12 steps of the final Monte Carlo evaluation (all
+   its rollouts and candidates), per step and extrapolated to its horizon.
 2. **Full runs**, old and new started *at the same time* (they share the machine's load; the
    new one finishes first, after which the old one runs with less competition, so the measured
    ratio is conservative): training seconds, per-iteration seconds, the final Monte Carlo
    evaluation's seconds, the whole run's seconds (wall clock, and the process's CPU seconds, which
-   depend less on what else the machine runs), and the final J and gap to the discretised J*.
+   depend less on what else the machine runs), and the final J and gap to the discretised J*;
+   the 1-minute load is sampled every 5 s while they run; the new side also records how its
+   candidates were stepped (affine batches, full batches, largest real-step check error).
 
 Prints tables, writes benchmarks/results/pendulum_lmdp_speed.json. Timings on a shared machine
 are noisy: the load (``os.getloadavg``) is recorded before and after each part.
