@@ -83,6 +83,10 @@ def test_degenerate_weights_are_flagged_by_the_effective_sample_size():
     est = tabular_optimum_estimate(p, p.log_p0, 3000, 20000, gen(1))
     assert est.ess < 2
     assert est.estimate > sol.objective + 3 * est.stderr
+    # so metrics.json keeps the (upward-biased) estimate but reports no standard error for it
+    m = est.metrics()
+    assert m["optimum_estimate"] == est.estimate and m["optimum_estimate_se"] is None
+    assert m["estimated_gap_se"] is None and m["certificate"]["reliable"] is False
 
 
 def test_dropping_the_log_ratio_is_detected(solved):

@@ -50,10 +50,19 @@ class OptimumEstimate:
         had no exited path there is no estimate: the entries are None."""
         gap, gap_se = (self.gap, self.gap_stderr) if objective is None else (objective - self.estimate, self.stderr)
         known = lambda x: x if math.isfinite(x) else None      # no path exited: no estimate (JSON null)
-        return {"optimum_estimate": known(self.estimate), "optimum_estimate_se": known(self.stderr),
-                "estimated_gap": known(gap), "estimated_gap_se": known(gap_se),
-                "certificate": {k: v for k, v in asdict(self).items()
-                                if k not in ("estimate", "stderr", "gap", "gap_stderr")}}
+        # below MIN_ESS effective paths the delta method's standard errors describe a handful of
+        # paths, not the estimate (one exited path of n gives se = 1 nat whatever n): null
+        reliable = self.ess >= MIN_ESS
+        se = known if reliable else (lambda x: None)
+        return {"optimum_estimate": known(self.estimate), "optimum_estimate_se": se(self.stderr),
+                "estimated_gap": known(gap), "estimated_gap_se": se(gap_se),
+                "certificate": {**{k: v for k, v in asdict(self).items()
+                                   if k not in ("estimate", "stderr", "gap", "gap_stderr")},
+                                "reliable": bool(reliable)}}
+
+
+#: the smallest effective sample size at which the certificate's standard errors are reported
+MIN_ESS = 5
 
 
 def optimum_estimate(S: torch.Tensor, exited: torch.Tensor | None = None, start: torch.Tensor | None = None,
