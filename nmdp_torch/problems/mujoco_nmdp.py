@@ -633,13 +633,11 @@ class MuJoCoNMDP:
         miss = self._miss(r, J, step, u, scale)
         far = (miss > RECOVERY_TOL).nonzero().squeeze(-1)
         if len(far):
-            # a first guess outside the basin (a constraint switching on inside an RK4 step):
-            # restart from the best of a spread of inputs around it, then Gauss–Newton again
-            # (the residual jumps where a constraint switches on inside a step, and has local minima
-            # that are no solution: a beam search that zooms in, 4 rounds each 1/8 as wide, keeping
-            # the 8 best inputs of each round that lie apart, one per basin)
-            # centred on the first guess and on the middle of the command range, wide enough to
-            # hold every command in the range plus 8 noise s.d.
+            # A first guess outside the basin: where a constraint switches on inside an RK4 step
+            # the residual jumps and has local minima that are no solution. A beam search over
+            # the command range plus 8 noise s.d., centred on the guess and on the range's middle,
+            # zooms in 4 rounds (each 1/8 as wide) keeping the 8 best inputs that lie apart (one
+            # per basin); Gauss–Newton from each of them finishes.
             lo, hi = self.ctrl_low, self.ctrl_high
             bounded = torch.isfinite(lo) & torch.isfinite(hi)
             mid = torch.where(bounded, (lo + hi) / 2, torch.zeros_like(lo))
@@ -660,7 +658,6 @@ class MuJoCoNMDP:
                 norms = replay(far.repeat_interleave(Z), tries.reshape(F * Z, m)).norm(dim=-1).reshape(F, Z)
                 beam = torch.stack([_apart(tries[f], norms[f], width / 16, 8) for f in range(F)])
                 width = width / 8
-            # then Gauss–Newton from each of the beam's inputs; the best per transition wins
             B = beam.shape[1]
             rows = far.repeat_interleave(B)
             start = beam.reshape(F * B, m)
