@@ -170,7 +170,7 @@ def test_cli_refusals_are_one_line(tmp_path):
     r = _run(base + ["algo.candidate_scheme=cells", "algo.candidates=10"], tmp_path)
     assert r.returncode != 0 and "must be k^2" in r.stderr
     r = _run(base + ["critic=lstd", "critic.features=rbf"], tmp_path)
-    assert r.returncode != 0 and "use critic=td" in r.stderr
+    assert r.returncode != 0 and "use critic.features=fourier or critic=td" in r.stderr
     for res in (r,):
         assert "Traceback" not in res.stderr
 

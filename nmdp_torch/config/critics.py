@@ -13,6 +13,7 @@ class LinearFeatures(StrEnum):
     one_hot = "one_hot"   # exact representation on tables
     problem = "problem"   # the problem's own state features (plus a constant)
     rbf = "rbf"           # normalised Gaussian RBFs on an (α, ω) grid (continuous pendulum)
+    fourier = "fourier"   # random Fourier features of the problem's observation (any continuous model)
 
 
 @dataclass
@@ -32,6 +33,8 @@ class LSTDCriticConfig:
     memory_max_kl: float = 0.01           # ... reused only after a policy step with KL below this
     rbf_centres: List[int] = field(default_factory=lambda: [12, 12])  # features=rbf: α × ω centres
     rbf_omega_max: float = 8.0            # features=rbf: centres span ω ∈ [−rbf_omega_max, rbf_omega_max]
+    fourier_features: int = 400           # features=fourier: how many cos(w·o + b) of the observation o
+    fourier_bandwidth: float = 1.0        # ... w ~ N(0, bandwidth² I): a Gaussian kernel of width 1/bandwidth
 
 
 @dataclass

@@ -79,6 +79,7 @@ RANGES: dict[str, Range] = {
     # critic
     "critic.lam": UNIT, "critic.ridge": ge(0), "critic.memory": Range(0.0, 1.0, False, True),
     "critic.memory_max_kl": ge(0), "critic.rbf_centres": ge(2), "critic.rbf_omega_max": gt(0),
+    "critic.fourier_features": COUNT, "critic.fourier_bandwidth": gt(0),
     "critic.hidden": COUNT, "critic.lr": gt(0), "critic.epochs": COUNT, "critic.minibatch": COUNT,
     # algo
     "algo.iterations": COUNT, "algo.lr": gt(0), "algo.num_trajectories": COUNT, "algo.horizon": COUNT,

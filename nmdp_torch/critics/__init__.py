@@ -13,7 +13,7 @@ from ..problems.tabular import TabularProblem
 from ..seeding import generator
 from .base import Critic, CriticBatch
 from .exact import ExactCritic
-from .lstd import LSTDCritic
+from .lstd import FourierFeatures, LSTDCritic
 from .td import TDCritic
 
 __all__ = ["Critic", "CriticBatch", "ExactCritic", "LSTDCritic", "TDCritic", "build_tabular_critic",
@@ -53,8 +53,9 @@ def build_tabular_critic(cfg: DictConfig, problem: TabularProblem, formulation: 
 
 
 def build_continuous_critic(cfg: DictConfig, problem, formulation: Formulation, seed: int) -> Critic:
-    """A critic for continuous states: neural TD(λ) on the problem's features (any model), or,
-    for ``problem=pendulum_lmdp``, LSTD(λ) on a normalised RBF grid over (α, ω) plus a constant."""
+    """A critic for continuous states: neural TD(λ) on the problem's features (any model); LSTD(λ)
+    on random Fourier features of them (any model), or, for ``problem=pendulum_lmdp``, on a
+    normalised RBF grid over (α, ω) plus a constant."""
     name = cfg.name
     if name == "td":
         torch.manual_seed(seed)
@@ -62,12 +63,17 @@ def build_continuous_critic(cfg: DictConfig, problem, formulation: Formulation, 
         return TDCritic(net, problem.features, formulation, lam=cfg.lam, lr=cfg.lr, epochs=cfg.epochs,
                         minibatch=cfg.minibatch, generator=generator(seed, "critic"))
     if name == "lstd":
+        kind = value(cfg.features)
+        if kind == "fourier":
+            phi = FourierFeatures(problem.features, problem.features(problem.start).shape[-1],
+                                  int(cfg.fourier_features), float(cfg.fourier_bandwidth), seed)
+            return LSTDCritic(phi, formulation, lam=cfg.lam, ridge=cfg.ridge, memory=cfg.memory, dim=phi.dim)
+        if kind != "rbf":
+            raise ConfigError(f"critic=lstd on problem={problem.name} needs critic.features=fourier (any model) "
+                              f"or rbf (the pendulum), got {kind}")
         if problem.name != "pendulum_lmdp":
-            raise ConfigError(f"critic=lstd's RBF grid is laid over the pendulum's (α, ω); problem={problem.name} "
-                              f"has {problem.n} state dimensions: use critic=td (a network on the observation)")
-        if value(cfg.features) != "rbf":
-            raise ConfigError(f"critic=lstd on problem={problem.name} needs critic.features=rbf "
-                              f"(got {value(cfg.features)})")
+            raise ConfigError(f"critic.features=rbf is a grid over the pendulum's (α, ω); problem={problem.name} "
+                              f"has {problem.n} state dimensions: use critic.features=fourier or critic=td")
         from ..policies.rbf import RBFBasis
         basis = RBFBasis(*cfg.rbf_centres, omega_max=cfg.rbf_omega_max)
 
@@ -76,4 +82,4 @@ def build_continuous_critic(cfg: DictConfig, problem, formulation: Formulation, 
             return torch.cat([b, torch.ones_like(b[..., :1])], -1)
         return LSTDCritic(phi, formulation, lam=cfg.lam, ridge=cfg.ridge, memory=cfg.memory,
                           dim=basis.size + 1)
-    raise ConfigError(f"critic={name} does not apply to problem={problem.name} (td, lstd with features=rbf)")
+    raise ConfigError(f"critic={name} does not apply to problem={problem.name} (td, or lstd with features=fourier|rbf)")

@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import torch
@@ -110,3 +111,25 @@ class LSTDCritic(Critic):
     def load_state_dict(self, state: dict) -> None:
         self.w, self.rho = state["w"], float(state["rho"])
         self.stats = {k[5:]: v for k, v in state.items() if k.startswith("stat_")}
+
+
+class FourierFeatures:
+    """φ(x) = [√(2/D) cos(W o(x) + b), 1]: D random Fourier features of an observation o(x)
+    (Rahimi & Recht 2007), W ~ N(0, s² I), b ~ U[0, 2π), plus a constant. φ(x)ᵀφ(y) − 1 → the
+    Gaussian kernel exp(−s² ‖o(x) − o(y)‖²/2) as D grows, so LSTD on φ is a kernel regression of
+    v on the observation: any model, no grid over its state. Seeded: a run keeps its features."""
+
+    def __init__(self, observe: Callable[[torch.Tensor], torch.Tensor], obs_dim: int, count: int,
+                 bandwidth: float, seed: int = 0):
+        if count < 1 or not bandwidth > 0:
+            raise ValueError(f"Fourier features need count >= 1 and bandwidth > 0, got {count}, {bandwidth}")
+        g = torch.Generator().manual_seed(int(seed) + 7919)
+        self.observe, self.count = observe, int(count)
+        self.W = torch.randn(obs_dim, count, generator=g, dtype=torch.float64) * float(bandwidth)
+        self.b = torch.rand(count, generator=g, dtype=torch.float64) * (2 * math.pi)
+        self.dim = self.count + 1
+
+    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        o = self.observe(states).to(torch.float64)
+        f = math.sqrt(2.0 / self.count) * torch.cos(o @ self.W + self.b)
+        return torch.cat([f, torch.ones_like(f[..., :1])], -1)
