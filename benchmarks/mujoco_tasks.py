@@ -130,19 +130,24 @@ def cost_at_steps(run: dict, steps: int) -> float:
     return run["costs"][i]
 
 
-def versus_ppo(runs: list[dict]) -> list[dict]:
-    """Per task and seed: the best finite-horizon algorithm's cost at PPO's env steps vs PPO's."""
+def versus_ppo(runs: list[dict], budgets=()) -> list[dict]:
+    """Per task, PPO seed and budget (each of ``budgets`` within PPO's run, and PPO's final env
+    steps): the best finite-horizon run's cost at that many env steps (same seed, its last
+    iteration within the budget) against PPO's at the same budget."""
     out = []
     for task in sorted({r["task"] for r in runs}):
         ppo = [r for r in runs if r["task"] == task and r["algo"] == "ppo"]
         for p in ppo:
-            steps = p["env_steps"][-1]
             ours = [r for r in runs if r["task"] == task and r["algo"] != "ppo" and r["seed"] == p["seed"]]
             if not ours:
                 continue
-            best = min(ours, key=lambda r: cost_at_steps(r, steps))
-            out.append({"task": task, "seed": p["seed"], "env_steps": steps, "ppo": p["costs"][-1],
-                        "best_ours": cost_at_steps(best, steps), "best_algo": best["algo"]})
+            final = p["env_steps"][-1]
+            for steps in sorted({b for b in budgets if b < final} | {final}):
+                best = min(ours, key=lambda r: cost_at_steps(r, steps))
+                mine = cost_at_steps(best, steps)
+                theirs = cost_at_steps(p, steps)
+                out.append({"task": task, "seed": p["seed"], "env_steps": steps, "ppo": theirs,
+                            "best_ours": mine, "best_algo": best["algo"], "ours_lower": mine < theirs})
     return out
 
 
@@ -179,6 +184,10 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=200)
     ap.add_argument("--ppo-steps", type=int, default=None, help="PPO env steps (default: its config's)")
+    ap.add_argument("--ppo-extra", nargs="*", default=[],
+                    help="overrides for the PPO runs only (e.g. algo.frames_per_batch=15000 for 150-step tasks)")
+    ap.add_argument("--ppo-budgets", type=int, nargs="*", default=[750000, 1500000, 3000000],
+                    help="env-step budgets (besides PPO's final) at which versus_ppo compares")
     ap.add_argument("--tanh", action="store_true", help="problem.actuator=tanh, NMDP-REINFORCE, GN, PI² only")
     ap.add_argument("--extra", nargs="*", default=[], help="overrides for every run")
     ap.add_argument("--workers", type=int, default=2)
@@ -210,6 +219,7 @@ def main(argv=None):
                               "algo.env_steps=160", "algo.epochs=1"]
                     elif args.ppo_steps:
                         e.append(f"algo.env_steps={args.ppo_steps}")
+                    e += list(args.ppo_extra)
                 jobs.append({"task": task, "algo": algo, "seed": seed, "iterations": args.iterations, "extra": e,
                              "cache": args.cache if not args.quick else ""})
     t0 = time.perf_counter()
@@ -225,13 +235,13 @@ def main(argv=None):
     else:
         runs = [run_cached(j) for j in jobs]
     rows = summarise(runs)
-    vs = versus_ppo(runs)
+    vs = versus_ppo(runs, args.ppo_budgets)
     name = args.name or ("mujoco_tasks_tanh" if args.tanh else "mujoco_tasks") + ("_quick" if args.quick else "")
     cols = ["task", "algo", "seeds", "iterations", "env_steps", "final_median", "ratio_median", "ratio_best",
             "reached_1.10", "iters_to_1.10", "steps_to_1.10", "wall_s_median"]
     print(table(rows, cols))
     if vs:
-        print(table(vs, ["task", "seed", "env_steps", "ppo", "best_ours", "best_algo"]))
+        print(table(vs, ["task", "seed", "env_steps", "ppo", "best_ours", "best_algo", "ours_lower"]))
     path = write_results(name, {"args": vars(args), "rows": rows, "versus_ppo": vs, "missing": missing, "runs": runs,
                                 "wall_s": time.perf_counter() - t0})
     png = path[:-5] + ".png"

@@ -252,7 +252,8 @@ def test_user_model_and_cost_file_through_the_cli(tmp_path):
 @pytest.mark.parametrize("task,target", [
     ("cartpole", 1.05),
     pytest.param("acrobot", 1.10, marks=pytest.mark.xfail(
-        strict=True, reason="the acrobot default ends at 1.28 × reference on seed 0 (1.25, 1.29 on seeds 1, 2; README)")),
+        strict=True, reason="the acrobot default ends in a local optimum, 1.28 × reference on seed 0 (1.25, 1.29 on "
+                            "seeds 1, 2; 600 iterations: 1.28; README)")),
 ])
 def test_default_mujoco_task_reaches_its_target(tmp_path, task, target):
     """The default run (Gauss–Newton, 200 iterations, seed 0) against the trajopt reference

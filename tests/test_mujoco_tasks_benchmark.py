@@ -1,0 +1,29 @@
+"""benchmarks/mujoco_tasks.py: the PPO comparison is at equal environment steps."""
+
+import importlib.util
+import os
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("mujoco_tasks", os.path.join(ROOT, "benchmarks", "mujoco_tasks.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run(algo, seed, steps, costs):
+    return {"task": "t", "algo": algo, "seed": seed, "env_steps": steps, "costs": costs, "optimum": 1.0}
+
+
+def test_versus_ppo_reads_each_curve_at_the_same_budget():
+    m = _bench()
+    ppo = run("ppo", 0, [0, 100, 200, 300, 400], [9, 5, 4, 3, 2.5])
+    ours = run("gauss_newton", 0, [0, 150, 300, 450], [9, 6, 2.0, 1.0])     # 450 > PPO's 400: not counted
+    other_seed = run("gauss_newton", 1, [0, 10], [9, 0.1])                   # another seed: never compared
+    rows = m.versus_ppo([ppo, ours, other_seed], budgets=[200, 1000])
+    assert [(r["env_steps"], r["ppo"], r["best_ours"], r["ours_lower"]) for r in rows] == [
+        (200, 4, 6, False),          # ours: the last iteration within 200 steps is at 150 (cost 6)
+        (400, 2.5, 2.0, True)]       # PPO's final budget; ours at 300 steps (the 450-step point is beyond it)
+    assert m.cost_at_steps(ours, 149) == 9
