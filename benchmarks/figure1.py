@@ -196,7 +196,8 @@ def main() -> None:
                 config.register()
                 with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
                     c = compose("train", overrides=["problem=pendulum", *over])
-                n = math.ceil(c.algo.env_steps / c.algo.frames_per_batch)
+                from nmdp_torch.trainers.ppo import frames_per_batch
+                n = math.ceil(c.algo.env_steps / frames_per_batch(c.algo, c.problem.horizon))
                 jobs.append({"name": "ppo", "seed": seed, "overrides": over, "iterations": n})
                 continue
             for proto in args.protocols:

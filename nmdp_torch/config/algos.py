@@ -157,7 +157,8 @@ class PPOConfig:
     name: str = "ppo"
     env_steps: int = 3800000       # total environment steps (default: nmdp_reinforce's default run)
     num_envs: int = 100            # environments stepped together (one batched EnvBase)
-    frames_per_batch: int = 10000  # env steps per PPO iteration (num_envs whole episodes)
+    frames_per_batch: Optional[int] = None  # env steps per PPO iteration (whole episodes; None:
+                                   # num_envs × problem.horizon, one episode per environment)
     epochs: int = 10
     minibatch: int = 1000
     lr: float = 1e-2                # Adam, actor (RBF weights) and critic; 3e-4 barely moves the RBF

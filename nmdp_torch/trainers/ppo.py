@@ -34,6 +34,12 @@ from .base import Trainer
 from .finite_horizon import evaluate_state_policy, load_problem_reference, pendulum_metrics
 
 
+
+def frames_per_batch(algo_cfg, horizon: int) -> int:
+    """Env steps per PPO iteration: ``algo.frames_per_batch``, or one whole episode per environment."""
+    f = algo_cfg.get("frames_per_batch")
+    return int(algo_cfg.num_envs) * int(horizon) if f is None else int(f)
+
 class GaussianHead(nn.Module):
     """(state, time) -> (loc, scale) of PPO's pre-tanh Gaussian: loc = raw_θ(x, t)/h, h the
     half-width of each actuator's command box."""
@@ -84,11 +90,13 @@ class PPOTrainer(Trainer):
         a = cfg.algo
         self.problem = build_mujoco_problem(cfg.problem)
         T = self.problem.horizon
-        if a.frames_per_batch % (a.num_envs * T) != 0:
-            raise ConfigError(f"algo.frames_per_batch ({a.frames_per_batch}) must be a multiple of "
+        self.frames_per_batch = frames_per_batch(a, T)
+        if self.frames_per_batch % (a.num_envs * T) != 0:
+            raise ConfigError(f"algo.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
                               f"num_envs × horizon ({a.num_envs} × {T}): whole episodes per batch")
-        if a.frames_per_batch % a.minibatch != 0:
-            raise ConfigError("algo.frames_per_batch must be a multiple of algo.minibatch")
+        if self.frames_per_batch % a.minibatch != 0:
+            raise ConfigError(f"algo.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
+                              f"algo.minibatch ({a.minibatch})")
         self.policy = build_state_policy(cfg.policy, self.problem, generator(cfg.seed, "init"))
         p = self.problem
         if not (torch.isfinite(p.ctrl_low).all() and torch.isfinite(p.ctrl_high).all()):
@@ -108,7 +116,7 @@ class PPOTrainer(Trainer):
                                 entropy_bonus=a.entropy_coef > 0, entropy_coeff=float(a.entropy_coef),
                                 critic_coeff=1.0, loss_critic_type="l2", normalize_advantage=True)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=float(a.lr))
-        self.collector = Collector(self.env, self.actor, frames_per_batch=int(a.frames_per_batch),
+        self.collector = Collector(self.env, self.actor, frames_per_batch=self.frames_per_batch,
                                    total_frames=-1, reset_at_each_iter=True,
                                    auto_register_policy_transforms=False)
         self._batches = iter(self.collector)
@@ -120,8 +128,7 @@ class PPOTrainer(Trainer):
 
     @property
     def total_iterations(self) -> int:
-        a = self.cfg.algo
-        return math.ceil(int(a.env_steps) / int(a.frames_per_batch))
+        return math.ceil(int(self.cfg.algo.env_steps) / self.frames_per_batch)
 
     def parameters(self) -> list[torch.Tensor]:
         return list(self.loss.parameters())
