@@ -25,15 +25,13 @@ from typing import Callable, Optional
 import mujoco
 import torch
 
-from ..errors import SimulationError, UserError
+from ..errors import UserError
 from ..logger import say
-from .mujoco_nmdp import check_model, has_constraints, inverse_dynamics_is_exact
+from .mujoco_nmdp import INVERTIBLE_INTEGRATORS, check_model, diverged, has_constraints, inverse_dynamics_is_exact
 
 D = torch.float64
 #: MuJoCo's mjMAXVAL: a |qpos|, |qvel| or |qacc| beyond it makes mj_step reset the state to qpos0
 MJ_MAXVAL = 1e10
-_AFFINE_INTEGRATORS = (mujoco.mjtIntegrator.mjINT_EULER, mujoco.mjtIntegrator.mjINT_IMPLICIT,
-                       mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
 
 #: a batched full step: states (k, n), applied inputs (k, m) -> raw next states (k, n)
 StepFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -45,7 +43,7 @@ def input_affine_reason(model: mujoco.MjModel, actuator: str = "linear") -> Opti
     first, which is not affine."""
     if actuator != "linear":
         return f"problem.actuator={actuator} is not affine in the input"
-    if mujoco.mjtIntegrator(model.opt.integrator) not in _AFFINE_INTEGRATORS:
+    if mujoco.mjtIntegrator(model.opt.integrator) not in INVERTIBLE_INTEGRATORS:
         return f"integrator {mujoco.mjtIntegrator(model.opt.integrator).name[6:]} is not affine in the input"
     try:
         check_model(model)      # joints, activation, plugins, no-slip
@@ -138,11 +136,8 @@ class InputAffineStep:
         acc = (v - states[:, None, self.nq:self.nq + self.nv]) / self.dt
         big = max(float(nxt.abs().max()), float(acc.abs().max())) if nxt.numel() else 0.0
         if not big <= MJ_MAXVAL:
-            speed = float(states[:, self.nq:].abs().max())
-            raise SimulationError(f"problem.model: MuJoCo's integration diverged (a candidate's state or "
-                                  f"acceleration is beyond {MJ_MAXVAL:.0e} or not finite) from states with |qvel| "
-                                  f"up to {speed:.3g}: the noise or the policy drives the model to speeds its "
-                                  f"timestep cannot follow (try a smaller problem.dt or less noise: problem.sigma0)")
+            raise diverged(f"a candidate's state or acceleration is beyond {MJ_MAXVAL:.0e} or not finite",
+                           float(states[:, self.nq:].abs().max()))
 
     def stats(self) -> dict:
         return {"affine_candidate_batches": self.affine_batches, "full_candidate_batches": self.full_batches,

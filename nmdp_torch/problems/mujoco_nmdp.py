@@ -62,11 +62,12 @@ from ..errors import ConfigError, SimulationError, UserError
 D = torch.float64
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 _CTRL = mujoco.mjtState.mjSTATE_CTRL.value
-#: integrators with a discrete-time inverse (``mjENBL_INVDISCRETE``); RK4 is recovered by replay
-_INTEGRATORS = {mujoco.mjtIntegrator.mjINT_EULER: "Euler",
+#: integrators with a discrete-time inverse (``mjENBL_INVDISCRETE``), the ones whose step is affine
+#: in the input where nothing else bends it; RK4 is recovered by replay
+INVERTIBLE_INTEGRATORS = {mujoco.mjtIntegrator.mjINT_EULER: "Euler",
                 mujoco.mjtIntegrator.mjINT_IMPLICIT: "implicit",
                 mujoco.mjtIntegrator.mjINT_IMPLICITFAST: "implicitfast"}
-_KNOWN_INTEGRATORS = set(_INTEGRATORS) | {mujoco.mjtIntegrator.mjINT_RK4}
+_KNOWN_INTEGRATORS = set(INVERTIBLE_INTEGRATORS) | {mujoco.mjtIntegrator.mjINT_RK4}
 #: the verified recovery: a replayed transition must match x_{t+1} to this relative accuracy
 RECOVERY_TOL = 1e-9
 RECOVERY_ITERATIONS = 8
@@ -145,7 +146,7 @@ def has_constraints(model: mujoco.MjModel) -> bool:
 def inverse_dynamics_is_exact(model: mujoco.MjModel) -> bool:
     """The class in which u = B⁺ f (f from ``mj_inverse``) is exact by construction: an Euler or
     implicit integrator, motors on joints (fixed gain, no bias), no constraints."""
-    return (model.opt.integrator in _INTEGRATORS and not has_constraints(model)
+    return (model.opt.integrator in INVERTIBLE_INTEGRATORS and not has_constraints(model)
             and (model.actuator_trntype == mujoco.mjtTrn.mjTRN_JOINT).all()
             and (model.actuator_gaintype == mujoco.mjtGain.mjGAIN_FIXED).all()
             and (model.actuator_biastype == mujoco.mjtBias.mjBIAS_NONE).all())
@@ -162,6 +163,13 @@ def _apart(points: torch.Tensor, values: torch.Tensor, sep: torch.Tensor, k: int
                 break
     chosen += [chosen[0]] * (k - len(chosen))
     return points[chosen]
+
+
+def diverged(what: str, speed: float) -> SimulationError:
+    """The one-line error for a diverged step (``what`` happened) from states with |qvel| ≤ speed."""
+    return SimulationError(f"problem.model: MuJoCo's integration diverged ({what}) from states with |qvel| up "
+                           f"to {speed:.3g}: the noise or the policy drives the model to speeds its timestep "
+                           f"cannot follow (try a smaller problem.dt or less noise: problem.sigma / problem.sigma0)")
 
 
 def _name(model, obj, i) -> str:
@@ -331,7 +339,7 @@ class MuJoCoNMDP:
         self._data = [mujoco.MjData(model) for _ in range(max(1, self.nthread))]
         # inverse dynamics (the first guess under RK4, which has no discrete inverse: an Euler copy)
         self._inv_model = model
-        if model.opt.integrator not in _INTEGRATORS:
+        if model.opt.integrator not in INVERTIBLE_INTEGRATORS:
             self._inv_model = copy.copy(model)
             self._inv_model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
         self._inv = mujoco.MjData(self._inv_model)
@@ -455,21 +463,24 @@ class MuJoCoNMDP:
         """The inverse of :meth:`apply`: applied input -> command + ε."""
         return applied if self.u_max is None else self.u_max * torch.atanh(applied / self.u_max)
 
+    def _command_box(self):
+        """(bounded, centre, half-width) of the command bounds per actuator (centre 0, half-width
+        1 where unbounded)."""
+        lo, hi = self.ctrl_low, self.ctrl_high
+        bounded = torch.isfinite(lo) & torch.isfinite(hi)
+        return (bounded, torch.where(bounded, (lo + hi) / 2, torch.zeros_like(lo)),
+                torch.where(bounded, (hi - lo) / 2, torch.ones_like(lo)))
+
     def squash(self, raw: torch.Tensor) -> torch.Tensor:
         """Map a policy's raw output (..., m) into the command bounds: c + h tanh((raw)/h) (identity
         where unbounded); c = 0, h = u_max for symmetric bounds (the pendulum's u_max tanh(raw/u_max))."""
-        lo, hi = self.ctrl_low, self.ctrl_high
-        bounded = torch.isfinite(lo) & torch.isfinite(hi)
-        c = torch.where(bounded, (lo + hi) / 2, torch.zeros_like(lo))
-        h = torch.where(bounded, (hi - lo) / 2, torch.ones_like(lo))
+        bounded, c, h = self._command_box()
         return torch.where(bounded, c + h * torch.tanh(raw / h), raw)
 
     def squash_slope(self, raw: torch.Tensor) -> torch.Tensor:
         """∂squash/∂raw (..., m): 1 − tanh²(raw/h) in [0, 1] (1 where unbounded); where it underflows
         to 0 (|raw| ≳ 19 h) the command no longer depends on θ."""
-        lo, hi = self.ctrl_low, self.ctrl_high
-        bounded = torch.isfinite(lo) & torch.isfinite(hi)
-        h = torch.where(bounded, (hi - lo) / 2, torch.ones_like(lo))
+        bounded, _, h = self._command_box()
         return torch.where(bounded, 1 - torch.tanh(raw / h) ** 2, torch.ones_like(raw))
 
     # ------------------------------------------------------------------ stepping
@@ -495,11 +506,7 @@ class MuJoCoNMDP:
                            sensordata=np.empty((k, 1, self.model.nsensordata)), chunk_size=None)
         if any(d.warning[bad].number for d in self._data):
             # MuJoCo resets a diverged state to qpos0 and only warns: a wrong transition, never silent
-            speed = float(np.abs(state[:, self.iv:self.iv + self.nv]).max())
-            raise SimulationError(f"problem.model: MuJoCo's integration diverged (it reset a state to qpos0) "
-                                  f"from states with |qvel| up to {speed:.3g}: the noise or the policy drives "
-                                  f"the model to speeds its timestep cannot follow (try a smaller problem.dt "
-                                  f"or less noise: problem.sigma / problem.sigma0)")
+            raise diverged("it reset a state to qpos0", float(np.abs(state[:, self.iv:self.iv + self.nv]).max()))
 
     def step(self, qpos: torch.Tensor, qvel: torch.Tensor, applied: torch.Tensor):
         """One MuJoCo step of a batch (k, ·) under applied inputs (k, m) -> (qpos', qvel')."""
@@ -638,12 +645,10 @@ class MuJoCoNMDP:
             # the command range plus 8 noise s.d., centred on the guess and on the range's middle,
             # zooms in 4 rounds (each 1/8 as wide) keeping the 8 best inputs that lie apart (one
             # per basin); Gauss–Newton from each of them finishes.
-            lo, hi = self.ctrl_low, self.ctrl_high
-            bounded = torch.isfinite(lo) & torch.isfinite(hi)
-            mid = torch.where(bounded, (lo + hi) / 2, torch.zeros_like(lo))
-            half = torch.where(bounded, (hi - lo) / 2, torch.zeros_like(lo))
+            bounded, mid, half = self._command_box()
+            half = torch.where(bounded, half, torch.zeros_like(half))
             if self.u_max is not None:                  # tanh: the applied input is within ±u_max
-                mid, half = torch.zeros_like(lo), self.u_max.clone()
+                mid, half = torch.zeros_like(mid), self.u_max.clone()
             first = u0.reshape(N, m)[far]
             F = len(far)
             beam = torch.stack([first, mid.expand(F, m)], 1)                  # (F, 2, m)
