@@ -6,6 +6,10 @@ beyond what ``weights_only`` allows):
     {"format": 1, "iteration": int, "samples": int, "wall_time_s": float,
      "config": <resolved config as YAML>, "overrides": [<command-line overrides>],
      "state": <trainer.state_dict()>, "torch_rng": ByteTensor}
+
+Every tensor is written from the CPU (:func:`to_host`) and read back onto ``map_location``
+(the CPU by default; a trainer's ``load_state_dict`` copies into its parameters on its own
+device), so a run trained on a GPU resumes or evaluates on a machine without one and back.
 """
 
 from __future__ import annotations
@@ -41,12 +45,29 @@ def atomic_write(path: str, write) -> None:
         raise
 
 
+def to_host(obj: Any) -> Any:
+    """``obj`` with every tensor in its dicts, lists and tuples moved to the CPU (CPU tensors
+    are kept as they are)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu() if obj.device.type != "cpu" else obj
+    if isinstance(obj, dict):
+        out = type(obj)((k, to_host(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):          # a module's state_dict: its version records
+            out._metadata = obj._metadata
+        return out
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
+        return type(obj)(*(to_host(v) for v in obj))
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_host(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(path: str, payload: dict[str, Any]) -> None:
-    payload = {"format": FORMAT, **payload}
+    payload = to_host({"format": FORMAT, **payload})
     atomic_write(path, lambda f: torch.save(payload, f))
 
 
-def load_checkpoint(path: str) -> dict[str, Any]:
+def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     path = os.path.expanduser(path)
     if not os.path.isfile(path):
         raise UserError(f"checkpoint not found: {path}")
@@ -61,7 +82,7 @@ def load_checkpoint(path: str) -> dict[str, Any]:
         raise UserError(f"{path}: truncated checkpoint (the file ends early; "
                         f"use an earlier checkpoint, they are written atomically)")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError:    # weights_only refused an object: never in our checkpoints
         raise UserError(f"{foreign} (it holds Python objects beyond tensors, numbers and strings)") from None
     except Exception as e:            # a CRC error, a missing record: the archive is damaged

@@ -27,13 +27,14 @@ _BOOKKEEPING = {".hydra", "train.log", "evaluate.log"}
 
 @contextlib.contextmanager
 def user_errors(run_dir: str | None = None):
-    """Bad input ends the program with one line on stderr and exit status 2 (1 for NaN)."""
+    """Bad input ends the program with one line on stderr and exit status 2 (1 for NaN, and for
+    a device this machine lacks); a run folder it leaves empty is removed."""
     try:
         yield
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         _remove_if_unused(run_dir)
-        sys.exit(2)
+        sys.exit(getattr(e, "exit_status", 2))
     except (NonFiniteError, NumericalError, distributed.OutOfSyncError) as e:
         # kept in the run's log: the run folder has a story to tell (and its last good checkpoint)
         say(f"error: {e}")

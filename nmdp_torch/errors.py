@@ -29,6 +29,13 @@ class ConfigError(UserError):
     """A config value that is well-typed but out of range, or a combination that makes no sense."""
 
 
+class DeviceUnavailableError(UserError):
+    """A device the trainer could use but this machine does not have (device=cuda without a
+    visible GPU): the input is fine, the machine is not, hence its own exit status."""
+
+    exit_status = 1
+
+
 class NonFiniteError(RuntimeError):
     """Training produced a NaN/inf; the last good checkpoint is kept."""
 

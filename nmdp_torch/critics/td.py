@@ -54,8 +54,17 @@ class TDCritic(Critic):
     def _v(self, states: torch.Tensor) -> torch.Tensor:
         return self._v_features(self.featurize(states))
 
+    def to(self, device: torch.device) -> "TDCritic":
+        """Run the network (and Adam) on ``device``; before the first fit. Features, returns and
+        values stay where the rollouts hold them (:meth:`_v_features` is the boundary)."""
+        if self.fits:
+            raise RuntimeError("TDCritic.to() must come before the first fit (Adam's moments would mix devices)")
+        self.net.to(device)
+        return self
+
     def _v_features(self, feats: torch.Tensor) -> torch.Tensor:
-        return self.net(feats.to(self.dtype)).squeeze(-1)
+        w = next(self.net.parameters())
+        return self.net(feats.to(device=w.device, dtype=w.dtype)).squeeze(-1).to(feats.device)
 
     def values(self, states: torch.Tensor) -> torch.Tensor:
         """v at ``states`` in float64 (whatever the network's dtype)."""

@@ -104,7 +104,7 @@ def theorem2_gauss_newton_step(scores: torch.Tensor, costs: torch.Tensor, grad: 
     A = scores * torch.sqrt(costs / K).unsqueeze(1)
     lam = float(damping) * float((A * A).sum()) / P
     lam = max(lam, torch.finfo(scores.dtype).tiny)
-    small = A @ A.T + lam * torch.eye(K, dtype=A.dtype)
+    small = A @ A.T + lam * torch.eye(K, dtype=A.dtype, device=A.device)
     inner = torch.linalg.solve(small, A @ grad)
     return (grad - A.T @ inner) / lam, lam
 
@@ -165,7 +165,7 @@ def pi2_reference_direction(basis: torch.Tensor, noise: torch.Tensor, cost_to_go
     if not time_invariant:
         return dtheta_t
     g_bar = (P.unsqueeze(-1) * basis).sum(0)                                  # (T, B)
-    w = (T - torch.arange(T, dtype=basis.dtype)).unsqueeze(1) * g_bar
+    w = (T - torch.arange(T, dtype=basis.dtype, device=basis.device)).unsqueeze(1) * g_bar
     return (w * dtheta_t).sum(0) / w.sum(0).clamp_min(torch.finfo(basis.dtype).tiny)
 
 
@@ -193,10 +193,10 @@ def pi2_reference_direction_general(jacobian: torch.Tensor, noise: torch.Tensor,
     P = torch.softmax(-h * (cost_to_go - lo) / span, 0)                            # (K, T)
     G = jacobian @ jacobian.transpose(-1, -2)                                        # (K, T, m, m)
     tiny = torch.finfo(jacobian.dtype).eps * G.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-300)
-    G = G + tiny[..., None, None] * torch.eye(m, dtype=jacobian.dtype)
+    G = G + tiny[..., None, None] * torch.eye(m, dtype=jacobian.dtype, device=jacobian.device)
     z = torch.linalg.solve(G, noise.unsqueeze(-1)).squeeze(-1)                      # (K, T, m)
     delta = (jacobian * z.unsqueeze(-1)).sum(-2)                                      # (K, T, P)
     dtheta_t = (P.unsqueeze(-1) * delta).sum(0)                                      # (T, P)
     g_bar = (P.unsqueeze(-1) * jacobian.abs().sum(-2)).sum(0)                        # (T, P)
-    w = (T - torch.arange(T, dtype=jacobian.dtype)).unsqueeze(1) * g_bar
+    w = (T - torch.arange(T, dtype=jacobian.dtype, device=jacobian.device)).unsqueeze(1) * g_bar
     return (w * dtheta_t).sum(0) / w.sum(0).clamp_min(torch.finfo(jacobian.dtype).tiny)

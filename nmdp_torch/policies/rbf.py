@@ -56,7 +56,7 @@ class PendulumPolicy(nn.Module):
         (row m of the states is evaluated with θ_m).
         """
         if self.time_varying:
-            t = torch.as_tensor(t, dtype=torch.long).expand(alpha.shape)
+            t = torch.as_tensor(t, dtype=torch.long, device=alpha.device).expand(alpha.shape)
         if theta is None:
             shape = alpha.shape
             out = self.raw(self.theta.unsqueeze(0), alpha.reshape(1, -1), omega.reshape(1, -1),
@@ -166,7 +166,7 @@ class RBFPolicy(PendulumPolicy):
         ea, ew = self._factors(alpha, omega)                       # (M, N, nα), (M, N, nω)
         if self.time_varying:
             W = theta.view(M, self.horizon, self.n_alpha, self.n_omega)
-            W = W[torch.arange(M).unsqueeze(1), t.clamp(0, self.horizon - 1)]   # (M, N, nα, nω)
+            W = W[torch.arange(M, device=W.device).unsqueeze(1), t.clamp(0, self.horizon - 1)]   # (M, N, nα, nω)
             num = torch.einsum("mni,mnij,mnj->mn", ea, W, ew)
         else:
             W = theta.view(M, self.n_alpha, self.n_omega)

@@ -11,6 +11,12 @@ states, so that per-rollout scores are one backward pass and a line search is on
   into the command bounds (:meth:`MuJoCoNMDP.squash`);
 * :class:`PendulumStatePolicy`: the pendulum policies (``policy=rbf|pendulum_mlp``, laid over
   (α, ω)) on the state of any model with one joint (nq = nv = 1) and one actuator.
+
+Devices: θ (and candidate θ's built from it) live on the policy's device (``policy.to(device)``);
+states and times come from the simulator on the CPU. :meth:`StatePolicy.raw` is the one
+boundary: it moves the states to θ's device, runs the network there and returns its output on
+the states' device, so the squash, the log-densities and the costs stay with the rollouts
+while autograd carries the gradient back to θ on its device.
 """
 
 from __future__ import annotations
@@ -42,6 +48,13 @@ class StatePolicy(nn.Module):
         return self.theta.numel()
 
     def raw(self, theta, state, t):
+        """The network's raw output (M, N, m) on the device of ``state``, computed on θ's device."""
+        dev = theta.device
+        out = self.network(theta, state.to(dev), None if t is None else t.to(dev))
+        return out.to(state.device)
+
+    def network(self, theta, state, t):
+        """(M, P), (M, N, n), (M, N) or None -> (M, N, m), all on θ's device."""
         raise NotImplementedError
 
     def squash(self, raw: torch.Tensor) -> torch.Tensor:
@@ -51,7 +64,7 @@ class StatePolicy(nn.Module):
         """u_c (..., m) for states (..., n); ``t`` an int or a tensor of the batch shape.
         ``theta`` (M, P): M policies, row m of the states (M, ...) evaluated with θ_m."""
         shape = state.shape[:-1]
-        tt = torch.as_tensor(t, dtype=torch.long).expand(shape) if self.time_varying else None
+        tt = torch.as_tensor(t, dtype=torch.long, device=state.device).expand(shape) if self.time_varying else None
         if theta is None:
             theta, M = self.theta.unsqueeze(0), 1
         else:
@@ -73,14 +86,14 @@ class StatePolicy(nn.Module):
         from torch.func import jacrev, vmap
         shape = state.shape[:-1]
         s = state.reshape(-1, state.shape[-1])
-        tt = torch.as_tensor(t, dtype=torch.long).expand(shape).reshape(-1)
+        tt = torch.as_tensor(t, dtype=torch.long, device=state.device).expand(shape).reshape(-1)
         theta = self.theta.detach()
 
         def one(th, x, ti):
             return self.command(x.reshape(1, 1, -1), ti.reshape(1, 1), theta=th.unsqueeze(0)).reshape(self.m)
 
         J = vmap(jacrev(one), in_dims=(None, 0, 0), chunk_size=4096)(theta, s, tt)
-        return J.reshape(*shape, self.m, theta.numel())
+        return J.reshape(*shape, self.m, theta.numel()).to(state.device)
 
     def describe(self) -> str:
         return type(self).__name__
@@ -119,7 +132,7 @@ class StateMLP(StatePolicy):
             h = torch.cat([h, (t.to(D) / self.horizon).unsqueeze(-1)], -1)
         return h
 
-    def raw(self, theta, state, t):
+    def network(self, theta, state, t):
         M = theta.shape[0]
         h = self.features(state, t)                                  # (M, N, d)
         offset = 0
@@ -148,15 +161,19 @@ class PendulumStatePolicy(StatePolicy):
         self.time_varying = inner.time_varying
         self.per_step_blocks = inner.time_varying      # the RBF's time-varying θ is one block per t
 
-    def raw(self, theta, state, t):
+    def network(self, theta, state, t):
         return self.inner.raw(theta, state[..., 0], state[..., 1], t).unsqueeze(-1)
 
     def squash(self, raw):
         return self.inner.squash(raw)
 
     def basis_jacobian(self, state, t):
-        """The RBF's restricted ∂u_c/∂θ (..., B) (the old pendulum path of PI²'s reference form)."""
-        return self.inner.command_jacobian(state[..., 0], state[..., 1], t)
+        """The RBF's restricted ∂u_c/∂θ (..., B) (the old pendulum path of PI²'s reference form),
+        computed on θ's device and returned on the states'."""
+        dev = self.theta.device
+        s = state.to(dev)
+        tt = t.to(dev) if isinstance(t, torch.Tensor) else t
+        return self.inner.command_jacobian(s[..., 0], s[..., 1], tt).to(state.device)
 
     def command_alpha_omega(self, alpha, omega, t=0):
         return self.inner.command(alpha, omega, t)

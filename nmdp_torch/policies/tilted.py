@@ -54,8 +54,12 @@ class FeatureMLPTilt(nn.Module):
         self.net = mlp(in_dim, hidden, 1, activation, dtype)
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
-        # features in the network's dtype (a float32 network on float64 states)
-        return self.net(self.featurize(states).to(self.net[0].weight.dtype)).squeeze(-1)
+        # features in the network's dtype (a float32 network on float64 states) and on its
+        # device: the states (and f, returned beside them) stay where the rollouts hold them,
+        # only the network runs on the parameters' device
+        feats = self.featurize(states)
+        w = self.net[0].weight
+        return self.net(feats.to(device=w.device, dtype=w.dtype)).squeeze(-1).to(feats.device)
 
 
 class LookupFeatures(nn.Module):

@@ -63,6 +63,7 @@ class ActorCriticTrainer(Trainer):
     problems = TABULAR
     formulations = ("fe", "ihd", "ih")
     progress_keys = ("objective", "relative_gap", "grad_norm", "critic_error")
+    cpu_only = "tabular: every iteration's exact policy evaluation is a scipy sparse solve on the CPU"
 
     def __init__(self, cfg, run_dir):
         super().__init__(cfg, run_dir)

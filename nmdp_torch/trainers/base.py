@@ -36,7 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .. import distributed
 from ..checkpoint import save_checkpoint, write_json
-from ..errors import ConfigError, NonFiniteError
+from ..errors import ConfigError, DeviceUnavailableError, NonFiniteError
 from ..logger import RunLogger, say
 
 
@@ -81,6 +81,8 @@ class Trainer:
     formulations: tuple[str, ...] = ()
     #: scalars shown on the console progress line
     progress_keys: tuple[str, ...] = ()
+    #: why this family runs on the CPU only (None: its networks and gradients run on ``device``)
+    cpu_only: str | None = "it has no device code path"
 
     def __init__(self, cfg: DictConfig, run_dir: str):
         self.cfg = cfg
@@ -91,7 +93,9 @@ class Trainer:
         self.overrides: list[str] = []
         self.resumed_from: str | None = None   # the checkpoint this run continues, if any
         self.rank, self.world_size = distributed.world()
-        check_device(str(cfg.get("device", "cpu")), cfg.algo.name)
+        #: where parameters, critics and gradients live; simulation and sampling stay on the CPU
+        self.device = check_device(str(cfg.get("device", "cpu")), cfg.algo.name, self.cpu_only,
+                                   self.world_size)
 
     # ------------------------------------------------------------ to implement
     def train_step(self, iteration: int) -> dict[str, float]:
@@ -213,17 +217,34 @@ class Trainer:
                                  f"Last good checkpoint: {where}")
 
 
-def check_device(device: str, algo: str) -> None:
-    """``device=cpu`` is what every trainer runs on; anything else is refused in one line rather
-    than accepted and ignored (no trainer has a GPU path yet)."""
-    if device == "cpu":
-        return
+def check_device(device: str, algo: str, cpu_only: str | None = "it has no device code path",
+                 world_size: int = 1) -> torch.device:
+    """The torch device of ``device=...`` for a trainer family, or one line saying why not.
+
+    ``cpu_only``: the family's reason to refuse anything but the CPU (None: it has a device
+    path). ``device=cuda`` on a machine where torch sees no GPU is its own error
+    (:class:`DeviceUnavailableError`, exit status 1): the config is fine, the machine is not."""
     try:
-        torch.device(device)
+        dev = torch.device(device)
     except (RuntimeError, ValueError):
-        raise ConfigError(f"device={device!r} is not a torch device (use device=cpu)") from None
-    raise ConfigError(f"device={device}: algo={algo} runs on the CPU only (no trainer has a GPU path yet; "
-                      f"MuJoCo steps on the CPU regardless): use device=cpu")
+        raise ConfigError(f"device={device!r} is not a torch device (use device=cpu or device=cuda)") from None
+    if dev.type == "cpu":
+        return torch.device("cpu")
+    if cpu_only is not None:
+        raise ConfigError(f"device={device}: algo={algo} runs on the CPU only ({cpu_only}): use device=cpu")
+    if dev.type != "cuda":
+        raise ConfigError(f"device={device}: only device=cpu and device=cuda[:N] are supported")
+    if not torch.cuda.is_available():
+        raise DeviceUnavailableError(f"device={device}: no CUDA device visible to torch "
+                                     f"(torch.cuda.is_available() is False; CUDA_VISIBLE_DEVICES="
+                                     f"{os.environ.get('CUDA_VISIBLE_DEVICES', 'unset')}): use device=cpu")
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise DeviceUnavailableError(f"device={device}: torch sees {torch.cuda.device_count()} CUDA "
+                                     f"device(s) (cuda:0 to cuda:{torch.cuda.device_count() - 1})")
+    if world_size > 1:
+        raise ConfigError(f"device={device} under torchrun: the collectives are gloo on the CPU; "
+                          f"run data-parallel training with device=cpu")
+    return dev if dev.index is not None else torch.device("cuda", torch.cuda.current_device())
 
 
 def report(trainer: Trainer, metrics: dict[str, Any]) -> None:

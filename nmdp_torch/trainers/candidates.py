@@ -50,6 +50,7 @@ class CandidateActorCriticTrainer(Trainer):
     problems = ("pendulum_lmdp", "mujoco_lmdp")
     formulations = ("fe", "ihd", "ih")
     progress_keys = ("objective", "relative_gap", "kl_per_step", "critic_td_loss")
+    cpu_only = None        # networks and gradients on cfg.device, MuJoCo on the CPU
 
     def __init__(self, cfg, run_dir):
         super().__init__(cfg, run_dir)
@@ -83,6 +84,13 @@ class CandidateActorCriticTrainer(Trainer):
             self.policy.to(self.dtype)
             if hasattr(self.critic, "cast"):
                 self.critic.cast(self.dtype)
+        # initialised on the CPU (the same weights on every device), then placed: f_θ and the TD
+        # critic's network, their gradients and optimiser states on cfg.device; MuJoCo, the
+        # candidates, the softmax weights and LSTD stay on the CPU (the networks are the boundary)
+        self.policy.to(self.device)
+        self.params = list(self.policy.parameters())
+        if hasattr(self.critic, "net"):
+            self.critic.to(self.device)
         warm_forms = [str(x) for x in a.critic_warm_formulations]
         unknown = sorted(set(warm_forms) - set(self.formulations))
         if unknown:

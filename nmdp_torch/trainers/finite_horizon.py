@@ -20,6 +20,11 @@ One loop (paper §5.1's protocol), one method per algorithm for the update *dire
 
 ``algo=nmdp_reinforce|gauss_newton|pi2|reinforce`` all run here; ``algo=ppo`` is
 :mod:`nmdp_torch.trainers.ppo`.
+
+Devices (``device=cuda``): θ, the candidate θ's of the line search, the per-rollout scores, the
+direction and the Gauss–Newton / PI² solves live on ``self.device``; MuJoCo, the noise, the
+recovered inputs, the costs and the log-densities stay on the CPU in float64. The policy's
+:meth:`~nmdp_torch.policies.state.StatePolicy.raw` is the boundary (states in, raw outputs back).
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ class FiniteHorizonTrainer(Trainer):
     problems = ("pendulum", "mujoco")
     formulations = ("fh",)
     progress_keys = ("noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s")
+    cpu_only = None        # networks and gradients on cfg.device, MuJoCo on the CPU
 
     def __init__(self, cfg: DictConfig, run_dir: str):
         super().__init__(cfg, run_dir)
@@ -70,7 +76,8 @@ class FiniteHorizonTrainer(Trainer):
                               "0 <= ls_grow <= ls_candidates")
         self.algo = a.name
         self.problem = build_mujoco_problem(cfg.problem)
-        self.policy = build_state_policy(cfg.policy, self.problem, generator(cfg.seed, "init"))
+        # drawn on the CPU (the same θ on every device), then placed
+        self.policy = build_state_policy(cfg.policy, self.problem, generator(cfg.seed, "init")).to(self.device)
         if self.algo == "pi2" and a.lam is not None and not a.lam > 0:
             raise ConfigError(f"algo.lam must be positive (or null for the min–max rule), got {a.lam}")
         if self.algo == "gauss_newton" and not a.damping > 0:
@@ -128,8 +135,9 @@ class FiniteHorizonTrainer(Trainer):
         and their sum over rows the batch gradient."""
         k, T, _ = batch.applied.shape
         rows = self.theta.detach().expand(k, -1).clone().requires_grad_(True)
-        t = torch.arange(T).expand(k, T)
-        u_c = self.policy.command(batch.traj.state[:, :T], t, theta=rows)
+        state = batch.traj.state[:, :T]
+        t = torch.arange(T, device=state.device).expand(k, T)
+        u_c = self.policy.command(state, t, theta=rows)
         return rows, u_c
 
     def theorem1_gradient(self, rows, log_prob, batch, retain_graph=False) -> torch.Tensor:
@@ -159,7 +167,7 @@ class FiniteHorizonTrainer(Trainer):
             raise ConfigError(f"algo=gauss_newton needs a path cost S(X) >= 0 (Theorem 2: H = E[S ∇logΠ ∇logΠᵀ] "
                               f"is positive semi-definite only then); a rollout cost {float(costs.min()):.4g}: "
                               f"add a constant to problem.cost (or problem.terminal_cost), or use algo=nmdp_reinforce")
-        step, lam = theorem2_gauss_newton_step(scores, costs, g, float(self.cfg.algo.damping))
+        step, lam = theorem2_gauss_newton_step(scores, costs.to(scores.device), g, float(self.cfg.algo.damping))
         return -step, {"damping": lam, "pooled": True}
 
     def pi2_direction(self, batch: Batch) -> tuple[torch.Tensor, dict]:
@@ -175,11 +183,11 @@ class FiniteHorizonTrainer(Trainer):
             # the softmax weights and λ are over the pooled batch under torchrun (as one process would)
             scores, S = distributed.all_gather_cat(scores), distributed.all_gather_cat(batch.cost)
             lam = float(a.lam) if a.lam is not None else max(float(S.max() - S.min()), 1e-12) / float(a.h)
-            d = theorem4_pi2_paper_direction(scores, S, lam, 1.0)
+            d = theorem4_pi2_paper_direction(scores, S.to(scores.device), lam, 1.0)
             return d, {"temperature": lam, "pooled": True}
-        t = torch.arange(T).expand(k, T)
-        ctg = cost_to_go(batch.step_cost, batch.final_cost)
         state = batch.traj.state[:, :T]
+        t = torch.arange(T, device=state.device).expand(k, T)
+        ctg = cost_to_go(batch.step_cost, batch.final_cost)
         with torch.no_grad():
             if isinstance(self.policy, PendulumStatePolicy) and hasattr(self.policy.inner, "command_jacobian"):
                 basis = self.policy.basis_jacobian(state, t)              # RBF: the block in use
@@ -217,7 +225,7 @@ class FiniteHorizonTrainer(Trainer):
         nothing but ∂u_c/∂θ underflows to 0."""
         k, T, _ = batch.applied.shape
         state = batch.traj.state[:, :T].reshape(1, k * T, -1)
-        t = torch.arange(T).repeat(k).reshape(1, k * T) if self.policy.time_varying else None
+        t = torch.arange(T, device=state.device).repeat(k).reshape(1, k * T) if self.policy.time_varying else None
         var = self.problem.noise_std ** 2
         if self.algo == "reinforce":
             var = var + self.policy_noise ** 2
@@ -261,15 +269,15 @@ class FiniteHorizonTrainer(Trainer):
             kl, slope = self.step_measures(batch, theta + e.unsqueeze(1) * unit)
             return (kl <= cap) & (slope >= floor)
 
-        feasible = ok(etas)
+        feasible = ok(etas).to(etas.device)      # measured with the rollouts, applied to θ's
         if bool(feasible.any()):
             return etas[feasible]
         eta = float(etas[0])
         for _ in range(200):      # KL ~ η² and the slope → its current value as η → 0
             eta /= float(a.ls_factor)
-            if bool(ok(torch.tensor([eta], dtype=torch.float64))[0]):
+            if bool(ok(torch.tensor([eta], dtype=torch.float64, device=theta.device))[0]):
                 break
-        return torch.tensor([eta], dtype=torch.float64)
+        return torch.tensor([eta], dtype=torch.float64, device=theta.device)
 
     def line_search(self, direction: torch.Tensor, iteration: int, batch: Batch) -> tuple[float, int]:
         """Try θ + η d/‖d‖ for ls_candidates step lengths η around the last accepted one (those
@@ -286,7 +294,7 @@ class FiniteHorizonTrainer(Trainer):
         n = int(a.ls_candidates)
         if not math.isfinite(norm) or norm == 0.0:
             return 0.0, 0
-        powers = torch.arange(n, dtype=torch.float64) - (n - 1 - int(a.ls_grow))
+        powers = torch.arange(n, dtype=torch.float64, device=self.theta.device) - (n - 1 - int(a.ls_grow))
         etas = self.trust_region(batch, direction, self.step_size * float(a.ls_factor) ** powers)
         n = self.ls_tried = etas.numel()
         theta = self.theta.detach()
@@ -326,7 +334,7 @@ class FiniteHorizonTrainer(Trainer):
         t0 = time.perf_counter()
         batch = self.collect(iteration)
         direction, info = self.direction_fn(batch)
-        direction = direction.detach()
+        direction = direction.detach().to(self.device)     # the PI² reference forms solve on the CPU
         if not info.pop("pooled", False):     # a mean over rollouts: the mean of the ranks' means
             distributed.all_reduce_mean([direction])
         steps = batch.applied.shape[0] * batch.applied.shape[1]
@@ -340,7 +348,8 @@ class FiniteHorizonTrainer(Trainer):
             norm = float(direction.norm())
             step = float(self.cfg.algo.lr)
             if math.isfinite(norm) and norm > 0:
-                step = float(self.trust_region(batch, direction, torch.tensor([step * norm], dtype=torch.float64))[0]) / norm
+                step = float(self.trust_region(batch, direction, torch.tensor([step * norm], dtype=torch.float64,
+                                                                              device=self.device))[0]) / norm
             with torch.no_grad():
                 self.theta.add_(step * direction)
         if value(self.cfg.algo.linesearch) != "noiseless":

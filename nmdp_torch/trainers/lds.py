@@ -40,6 +40,7 @@ class LDSTrainer(Trainer):
     problems = ("lds", "lds_ring", "lds_file")
     formulations = ("fh",)
     progress_keys = ("cost", "grad_norm", "relative_gap", "gap_to_riccati")
+    cpu_only = "the LDS gains are tiny matrices scored by the exact Riccati cost, nothing for a GPU to do"
 
     def __init__(self, cfg: DictConfig, run_dir: str):
         super().__init__(cfg, run_dir)

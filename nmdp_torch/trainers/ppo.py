@@ -11,6 +11,11 @@ box; σ is learned (one per actuator). The reported ``noiseless_cost`` is that c
 
 One iteration = one Collector batch (num_envs whole episodes), GAE advantages (γ = 1: the
 finite-horizon sum, time t/T in the critic's input), ``epochs`` passes of shuffled minibatches.
+
+Devices (``device=cuda``): the actor, the critic, the loss, GAE and Adam on ``self.device``;
+the environment (MuJoCo) on the CPU. The Collector is the boundary: it moves each step's
+observations to the policy's device and the sampled actions back to the environment's, and
+stores the batch on the policy's device. Initial weights are drawn on the CPU, then placed.
 """
 
 from __future__ import annotations
@@ -79,6 +84,7 @@ class PPOTrainer(Trainer):
     problems = ("pendulum", "mujoco")
     formulations = ("fh",)
     progress_keys = ("noiseless_cost", "noisy_cost", "grad_norm", "step_size", "steps_per_s")
+    cpu_only = None        # networks and gradients on cfg.device, MuJoCo on the CPU
 
     def __init__(self, cfg: DictConfig, run_dir: str):
         super().__init__(cfg, run_dir)
@@ -103,22 +109,26 @@ class PPOTrainer(Trainer):
             raise ConfigError("algo=ppo needs a bounded command (ctrlrange on every actuator, or problem.u_max)")
         self.env = MuJoCoEnv(p, num_envs=int(a.num_envs), vel_scale=float(cfg.policy.get("vel_scale", 8.0)))
         self.head = GaussianHead(self.policy, (p.ctrl_high - p.ctrl_low) / 2, a.init_log_std)
-        lo, hi = (p.ctrl_low, p.ctrl_high) if p.m > 1 else (float(p.ctrl_low[0]), float(p.ctrl_high[0]))
+        lo, hi = ((p.ctrl_low.to(self.device), p.ctrl_high.to(self.device)) if p.m > 1
+                  else (float(p.ctrl_low[0]), float(p.ctrl_high[0])))
         self.actor = ProbabilisticActor(
             TensorDictModule(self.head, in_keys=["state", "time"], out_keys=["loc", "scale"]),
             in_keys=["loc", "scale"], distribution_class=TanhNormal,
             distribution_kwargs={"low": lo, "high": hi}, return_log_prob=True, spec=self.env.action_spec)
         torch.manual_seed(derive_seed(cfg.seed, "critic"))
         self.critic = ValueOperator(Critic(list(a.critic_hidden), p.observation_size), in_keys=["observation", "time"])
+        self.actor.to(self.device)
+        self.critic.to(self.device)
         self.advantage = GAE(gamma=float(a.gamma), lmbda=float(a.gae_lambda), value_network=self.critic,
                              average_gae=False)
         self.loss = ClipPPOLoss(self.actor, self.critic, clip_epsilon=float(a.clip),
                                 entropy_bonus=a.entropy_coef > 0, entropy_coeff=float(a.entropy_coef),
-                                critic_coeff=1.0, loss_critic_type="l2", normalize_advantage=True)
+                                critic_coeff=1.0, loss_critic_type="l2", normalize_advantage=True).to(self.device)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=float(a.lr))
         self.collector = Collector(self.env, self.actor, frames_per_batch=self.frames_per_batch,
                                    total_frames=-1, reset_at_each_iter=True,
-                                   auto_register_policy_transforms=False)
+                                   auto_register_policy_transforms=False, env_device="cpu",
+                                   policy_device=self.device, storing_device=self.device)
         self._batches = iter(self.collector)
         self.reference = load_problem_reference(cfg.problem, self.problem)
         self.noiseless_cost = float(self.problem.noiseless_costs(self.policy.command_fn())[0])
@@ -152,7 +162,7 @@ class PPOTrainer(Trainer):
         norms = []
         for _ in range(int(a.epochs)):
             for idx in torch.randperm(flat.numel(), generator=gen).split(int(a.minibatch)):
-                losses = self.loss(flat[idx])
+                losses = self.loss(flat[idx.to(flat.device)])      # drawn on the CPU generator
                 total = losses["loss_objective"] + losses["loss_critic"]
                 if "loss_entropy" in losses.keys():
                     total = total + losses["loss_entropy"]
