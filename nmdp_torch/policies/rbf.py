@@ -34,7 +34,7 @@ class PendulumPolicy(nn.Module):
 
     def __init__(self, num_params: int, u_max: float, horizon: int):
         super().__init__()
-        self.theta = nn.Parameter(torch.zeros(num_params, dtype=torch.float64))
+        self.theta = nn.Parameter(torch.zeros(num_params, dtype=torch.float64, device="cpu"))   # placed by .to()
         self.u_max = float(u_max)
         self.horizon = int(horizon)
 
@@ -95,8 +95,8 @@ class RBFBasis(nn.Module):
                               "omega_max > 0, width > 0")
         super().__init__()
         self.n_alpha, self.n_omega = int(n_alpha), int(n_omega)
-        a = -math.pi + 2 * math.pi * torch.arange(n_alpha, dtype=torch.float64) / n_alpha
-        b = torch.linspace(-omega_max, omega_max, n_omega, dtype=torch.float64)
+        a = -math.pi + 2 * math.pi * torch.arange(n_alpha, dtype=torch.float64, device="cpu") / n_alpha
+        b = torch.linspace(-omega_max, omega_max, n_omega, dtype=torch.float64, device="cpu")
         self.register_buffer("grid_alpha", a)
         self.register_buffer("grid_omega", b)
         ca, cb = torch.meshgrid(a, b, indexing="ij")
@@ -208,7 +208,7 @@ class PendulumMLP(PendulumPolicy):
         parts = []
         for o, i in self.shapes:
             bound = 1 / math.sqrt(i)
-            parts.append((torch.rand(o * i + o, generator=generator, dtype=torch.float64) * 2 - 1) * bound)
+            parts.append((torch.rand(o * i + o, generator=generator, dtype=torch.float64, device="cpu") * 2 - 1) * bound)
         with torch.no_grad():
             self.theta.copy_(torch.cat(parts))
 
@@ -237,7 +237,7 @@ def build_pendulum_policy(cfg, problem, generator: torch.Generator) -> PendulumP
                            omega_max=cfg.omega_max, width=cfg.width, time_varying=cfg.time_varying)
         with torch.no_grad():
             policy.theta.copy_(torch.randn(policy.num_params, generator=generator,
-                                           dtype=torch.float64) * cfg.init_std)
+                                           dtype=torch.float64, device="cpu") * cfg.init_std)
         return policy
     if name == "pendulum_mlp":
         act = getattr(cfg.activation, "value", cfg.activation)

@@ -116,12 +116,13 @@ class StateMLP(StatePolicy):
         self.vel_scale = float(vel_scale)
         sizes = [problem.observation_size + int(self.time_varying), *[int(h) for h in hidden], self.m]
         self.shapes = [(sizes[i + 1], sizes[i]) for i in range(len(sizes) - 1)]
-        self.theta = nn.Parameter(torch.zeros(sum(o * i + o for o, i in self.shapes), dtype=D))
+        self.theta = nn.Parameter(torch.zeros(sum(o * i + o for o, i in self.shapes), dtype=D, device="cpu"))
         self.activation = self._ACTIVATIONS[activation]
 
     def init_(self, generator: torch.Generator) -> None:
-        """Uniform ±1/√fan_in (PyTorch's Linear default), drawn from ``generator``."""
-        parts = [(torch.rand(o * i + o, generator=generator, dtype=D) * 2 - 1) / math.sqrt(i)
+        """Uniform ±1/√fan_in (PyTorch's Linear default), drawn from ``generator`` on the CPU (the
+        same θ whatever the policy's device)."""
+        parts = [(torch.rand(o * i + o, generator=generator, dtype=D, device="cpu") * 2 - 1) / math.sqrt(i)
                  for o, i in self.shapes]
         with torch.no_grad():
             self.theta.copy_(torch.cat(parts))

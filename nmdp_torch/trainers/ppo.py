@@ -53,8 +53,9 @@ class GaussianHead(nn.Module):
         super().__init__()
         self.policy = policy
         self.register_buffer("half_width", half_width.clone())
-        self.log_std = nn.Parameter(torch.full((policy.m,), float(init_log_std), dtype=torch.float64)
-                                    if policy.m > 1 else torch.tensor(float(init_log_std), dtype=torch.float64))
+        dev = policy.theta.device
+        self.log_std = nn.Parameter(torch.full((policy.m,), float(init_log_std), dtype=torch.float64, device=dev)
+                                    if policy.m > 1 else torch.tensor(float(init_log_std), dtype=torch.float64, device=dev))
 
     def forward(self, state: torch.Tensor, time: torch.Tensor):
         shape = state.shape[:-1]
@@ -161,7 +162,7 @@ class PPOTrainer(Trainer):
         gen = generator(self.cfg.seed, "critic", self.rank, iteration)
         norms = []
         for _ in range(int(a.epochs)):
-            for idx in torch.randperm(flat.numel(), generator=gen).split(int(a.minibatch)):
+            for idx in torch.randperm(flat.numel(), generator=gen, device="cpu").split(int(a.minibatch)):
                 losses = self.loss(flat[idx.to(flat.device)])      # drawn on the CPU generator
                 total = losses["loss_objective"] + losses["loss_critic"]
                 if "loss_entropy" in losses.keys():

@@ -1,0 +1,279 @@
+"""Devices: the neural trainers' device code paths, exercised on the CPU (this machine has no GPU;
+the CUDA tests run only where torch sees one).
+
+* ``device=cpu`` is bit-identical to the code before the device paths (fingerprints of every
+  neural trainer's state after a few iterations, tests/data/device_cpu_reference.json);
+* placement lint: one iteration of every neural trainer under a TorchFunctionMode that records
+  each tensor factory (torch.zeros, arange, tensor, ...) called without ``device=`` from the
+  device-aware code (policies, the finite-horizon gradients, the natural gradient, Theorem 8, the
+  finite-horizon and PPO trainers). On a GPU such a call puts a tensor on the CPU beside CUDA
+  ones; here it is caught on the CPU;
+* refusals: bad strings, trainers without a device path, ``device=cuda`` without a visible GPU
+  (one line, exit status 1, no run folder left behind);
+* checkpoints: written from the CPU, read with ``map_location`` (a file whose tensors claim
+  ``cuda:0`` loads here), and resumed/evaluated on an explicit device.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import os
+import subprocess
+import sys
+import types
+
+import pytest
+import torch
+from torch.overrides import TorchFunctionMode
+
+from device_reference import CASES, ROOT, compose, fingerprint, run_case
+from nmdp_torch.checkpoint import load_checkpoint, save_checkpoint, to_host
+from nmdp_torch.errors import ConfigError, DeviceUnavailableError
+from nmdp_torch.trainers import build_trainer
+from nmdp_torch.trainers.base import check_device
+
+torch.set_num_threads(1)
+CUDA = torch.cuda.is_available()
+needs_cuda = pytest.mark.skipif(not CUDA, reason="no CUDA device visible to torch")
+
+
+# ---------------------------------------------------------------------- bit-identical on the CPU
+REFERENCE = json.load(open(os.path.join(ROOT, "tests", "data", "device_cpu_reference.json")))["fingerprints"]
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_cpu_results_are_bit_identical_to_the_code_before_devices(tmp_path, name):
+    """The same seed gives the same state (parameters, optimiser and critic state, step sizes)
+    after the case's iterations as the code before the device paths (commit 19932a8)."""
+    assert run_case(name, str(tmp_path)) == REFERENCE[name]
+
+
+@pytest.mark.parametrize("name", ["nmdp_reinforce_rbf", "ppo_pendulum", "candidates_ihd_natural"])
+def test_an_explicit_cpu_device_string_is_the_same_run(tmp_path, name):
+    assert run_case(name, str(tmp_path), "device=cpu:0") == REFERENCE[name]
+
+
+def test_the_fingerprint_sees_a_changed_bit():
+    a = {"theta": torch.zeros(3, dtype=torch.float64), "step": 0.5}
+    b = {"theta": torch.tensor([0.0, 0.0, 5e-324], dtype=torch.float64), "step": 0.5}
+    assert fingerprint(a) != fingerprint(b) and fingerprint(a) == fingerprint({k: a[k] for k in ("step", "theta")})
+
+
+# ---------------------------------------------------------------------- placement lint
+FACTORIES = {torch.zeros, torch.ones, torch.empty, torch.full, torch.arange, torch.linspace, torch.logspace,
+             torch.eye, torch.tensor, torch.as_tensor, torch.randn, torch.rand, torch.randint, torch.randperm,
+             torch.scalar_tensor, torch.empty_strided, torch.tril_indices, torch.triu_indices}
+
+
+def _codes(obj, out: set) -> None:
+    """Every code object of a function, with its lambdas, comprehensions and inner functions."""
+    code = getattr(obj, "__code__", None)
+    if code is None:
+        return
+    stack = [code]
+    while stack:
+        c = stack.pop()
+        out.add(c)
+        stack += [k for k in c.co_consts if isinstance(k, types.CodeType)]
+
+
+def device_side_code() -> set:
+    """The code that must say where each new tensor goes: whole modules, and the functions of
+    shared modules that the neural trainers call on parameters and gradients."""
+    import nmdp_torch.gradients.finite_horizon as fh_grad
+    import nmdp_torch.gradients.infinite_horizon as ih_grad
+    import nmdp_torch.gradients.natural as natural
+    import nmdp_torch.policies.rbf as rbf
+    import nmdp_torch.policies.state as state
+    import nmdp_torch.policies.tilted as tilted
+    import nmdp_torch.trainers.actor_critic as ac
+    import nmdp_torch.trainers.finite_horizon as fh
+    import nmdp_torch.trainers.ppo as ppo
+    from nmdp_torch.critics.td import TDCritic
+
+    out: set = set()
+    for mod in (fh_grad, natural, rbf, state, tilted, fh, ppo):
+        for _, obj in vars(mod).items():
+            if inspect.isfunction(obj) and obj.__module__ == mod.__name__:
+                _codes(obj, out)
+            elif inspect.isclass(obj) and obj.__module__ == mod.__name__:
+                for v in vars(obj).values():
+                    _codes(getattr(v, "fget", None) or getattr(v, "__func__", None) or v, out)
+    for fn in (ih_grad.theorem8_gradient, ih_grad.theorem8_weights, ih_grad._grad, ac.trust_region_step,
+               TDCritic._v_features, TDCritic.values):
+        _codes(fn, out)
+    return out
+
+
+class UnplacedFactories(TorchFunctionMode):
+    """Records tensor factories called without ``device=`` directly from ``codes``."""
+
+    def __init__(self, codes: set):
+        super().__init__()
+        self.codes, self.found = codes, []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in FACTORIES and "device" not in kwargs:
+            caller = sys._getframe(1)
+            if caller.f_code in self.codes:
+                where = f"{os.path.relpath(caller.f_code.co_filename, ROOT)}:{caller.f_lineno}"
+                self.found.append(f"{where} torch.{func.__name__} without device=")
+        return func(*args, **kwargs)
+
+
+def test_the_placement_lint_catches_an_unplaced_factory():
+    def bad(x):
+        return x + torch.zeros(x.shape)                 # on a GPU: a CPU tensor beside a CUDA one
+
+    def good(x):
+        return x + torch.zeros(x.shape, device=x.device)
+
+    codes: set = set()
+    _codes(bad, codes)
+    _codes(good, codes)
+    with UnplacedFactories(codes) as lint:
+        good(torch.ones(2))
+        assert lint.found == []
+        bad(torch.ones(2))
+    assert len(lint.found) == 1 and "torch.zeros without device=" in lint.found[0]
+
+
+LINT_CASES = ["nmdp_reinforce_rbf", "nmdp_reinforce_noiseless_mlp", "gauss_newton_rbf", "pi2_paper_rbf",
+              "pi2_reference_mlp", "pi2_reference_rbf_tv", "reinforce_rbf", "cartpole_mlp_nmdp_reinforce",
+              "ppo_pendulum", "candidates_ihd_natural", "candidates_fe_adam"]
+LINT_EXTRA = {"nmdp_reinforce_rbf": ["algo.linesearch=none"], "cartpole_mlp_nmdp_reinforce": ["policy.time_varying=true"]}
+
+
+@pytest.mark.parametrize("name", LINT_CASES)
+def test_every_new_tensor_in_the_device_code_names_its_device(tmp_path, name):
+    """One iteration of the trainer (its construction too) under the placement lint."""
+    from nmdp_torch.seeding import seed_everything
+    overrides, _ = CASES[name]
+    cfg = compose(*overrides, *LINT_EXTRA.get(name, []), "device=cpu")
+    seed_everything(int(cfg.seed))
+    with UnplacedFactories(device_side_code()) as lint:
+        trainer = build_trainer(cfg, str(tmp_path))
+        trainer.train_step(0)
+    assert trainer.device == torch.device("cpu")
+    assert lint.found == [], "\n".join(sorted(set(lint.found)))
+
+
+# ---------------------------------------------------------------------- refusals
+def test_device_strings_and_trainers_without_a_device_path_are_refused_in_one_line():
+    assert check_device("cpu", "ppo", None) == torch.device("cpu")
+    assert check_device("cpu:0", "actor_critic") == torch.device("cpu")
+    with pytest.raises(ConfigError, match="is not a torch device"):
+        check_device("gpu0", "ppo", None)
+    with pytest.raises(ConfigError, match="algo=actor_critic runs on the CPU only .*scipy sparse"):
+        from nmdp_torch.trainers.actor_critic import ActorCriticTrainer
+        check_device("cuda", "actor_critic", ActorCriticTrainer.cpu_only)
+    with pytest.raises(ConfigError, match="only device=cpu and device=cuda"):
+        check_device("mps", "ppo", None)
+
+
+@pytest.mark.skipif(CUDA, reason="checks the machine without a GPU")
+def test_cuda_without_a_visible_gpu_is_one_line():
+    with pytest.raises(DeviceUnavailableError, match=r"device=cuda: no CUDA device visible to torch"):
+        check_device("cuda", "ppo", None)
+    with pytest.raises(DeviceUnavailableError, match=r"device=cuda:1: no CUDA device visible"):
+        check_device("cuda:1", "candidate_actor_critic", None)
+
+
+@pytest.mark.skipif(CUDA, reason="checks the machine without a GPU")
+@pytest.mark.parametrize("overrides, status, says", [
+    (["problem=pendulum", "algo.iterations=1", "device=cuda"], 1, "device=cuda: no CUDA device visible to torch"),
+    (["problem=pendulum_lmdp", "algo.iterations=1", "device=cuda"], 1, "device=cuda: no CUDA device visible"),
+    (["algo.iterations=1", "device=cuda"], 2, "device=cuda: algo=actor_critic runs on the CPU only"),
+    (["problem=lds", "device=cuda"], 2, "runs on the CPU only (the LDS gains"),
+    (["problem=pendulum", "device=tpu9"], 2, "is not a torch device"),
+])
+def test_train_py_refuses_in_one_line_and_leaves_no_run_folder(tmp_path, overrides, status, says):
+    run = tmp_path / "outputs" / "r"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *overrides, f"hydra.run.dir={run}"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=240,
+                       env={**os.environ, "PYTHONPATH": ROOT})
+    assert r.returncode == status, r.stderr
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], r.stderr
+    assert not run.exists() and not (tmp_path / "outputs").exists()
+
+
+# ---------------------------------------------------------------------- checkpoints
+def test_checkpoints_are_written_from_the_cpu_and_keep_their_structure(tmp_path):
+    net = torch.nn.Linear(2, 1, dtype=torch.float64)
+    state = {"policy": net.state_dict(), "list": [torch.ones(2), 3], "tuple": (torch.zeros(1),), "x": 1.5}
+    host = to_host(state)
+    assert host["policy"]._metadata == state["policy"]._metadata      # module version records kept
+    assert isinstance(host["tuple"], tuple) and host["list"][1] == 3
+    assert all(t.device.type == "cpu" for t in (host["list"][0], host["tuple"][0], *host["policy"].values()))
+    meta = {"w": torch.empty(3, device="meta")}   # a tensor off the CPU: to_host must move it (meta cannot)
+    with pytest.raises((NotImplementedError, RuntimeError)):
+        to_host(meta)
+
+
+def _claiming_cuda(path: str, payload: dict, monkeypatch) -> None:
+    """A checkpoint whose storages are recorded as living on cuda:0, as a GPU run's would be
+    without :func:`to_host` (torch.save writes each storage's location tag)."""
+    import torch.serialization as ser
+    monkeypatch.setattr(ser, "location_tag", lambda storage: "cuda:0")
+    torch.save({"format": 1, **payload}, path)
+    monkeypatch.undo()
+
+
+@pytest.mark.skipif(CUDA, reason="checks the machine without a GPU")
+def test_a_checkpoint_from_a_gpu_loads_on_the_cpu_through_map_location(tmp_path, monkeypatch):
+    path = str(tmp_path / "gpu.pt")
+    _claiming_cuda(path, {"config": "x: 1", "state": {"theta": torch.arange(4.0)}}, monkeypatch)
+    with pytest.raises(RuntimeError, match="CUDA"):                # what map_location is for
+        torch.load(path, weights_only=True)
+    ckpt = load_checkpoint(path)                                   # map_location="cpu"
+    assert ckpt["state"]["theta"].device.type == "cpu" and ckpt["state"]["theta"].tolist() == [0, 1, 2, 3]
+    assert load_checkpoint(path, map_location=torch.device("cpu"))["state"]["theta"].sum() == 6
+
+
+@pytest.mark.parametrize("name", ["nmdp_reinforce_rbf", "ppo_pendulum", "candidates_fe_adam"])
+def test_resume_and_evaluate_with_an_explicit_device(tmp_path, name):
+    """A checkpoint saved by a trainer on ``device`` restores into a trainer built for another
+    device string (here cpu and cpu:0) and continues exactly as the uninterrupted run."""
+    from nmdp_torch.seeding import seed_everything
+    overrides, _ = CASES[name]
+    cfg = compose(*overrides)
+    seed_everything(int(cfg.seed))
+    a = build_trainer(cfg, str(tmp_path / "a"))
+    for it in range(2):
+        a.train_step(it)
+        a.iteration = it + 1
+    a.save()
+    ckpt = load_checkpoint(a.checkpoint_path, map_location=a.device)
+    b = build_trainer(compose(*overrides, "device=cpu:0"), str(tmp_path / "b"))
+    b.restore(ckpt)
+    assert fingerprint(b.state_dict()) == fingerprint(a.state_dict())
+    b.train_step(2)                                # from the checkpoint's global RNG state (PPO samples with it)
+    torch.set_rng_state(ckpt["torch_rng"])
+    a.train_step(2)
+    assert fingerprint(b.state_dict()) == fingerprint(a.state_dict())
+
+
+# ---------------------------------------------------------------------- on a GPU (skipped here)
+@needs_cuda
+@pytest.mark.parametrize("name", ["nmdp_reinforce_rbf", "gauss_newton_rbf", "pi2_paper_rbf", "pi2_reference_mlp",
+                                  "pi2_reference_rbf_tv", "reinforce_rbf", "cartpole_mlp_nmdp_reinforce",
+                                  "ppo_pendulum", "candidates_ihd_natural", "candidates_fe_adam"])
+def test_cuda_runs_and_agrees_with_the_cpu(tmp_path, name):
+    """Parameters on the GPU after the iterations; float64 on both devices, so the runs agree to
+    rounding (different reduction orders), not bit for bit."""
+    from nmdp_torch.seeding import seed_everything
+    overrides, iterations = CASES[name]
+    states = {}
+    for dev in ("cpu", "cuda"):
+        cfg = compose(*overrides, f"device={dev}")
+        seed_everything(int(cfg.seed))
+        t = build_trainer(cfg, str(tmp_path / dev))
+        for it in range(iterations):
+            t.train_step(it)
+        assert all(p.device.type == dev for p in t.parameters())
+        states[dev] = [p.detach().cpu() for p in t.parameters()]
+    for c, g in zip(states["cpu"], states["cuda"]):
+        torch.testing.assert_close(g, c, rtol=1e-6, atol=1e-8)
