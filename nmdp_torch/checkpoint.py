@@ -49,7 +49,7 @@ def to_host(obj: Any) -> Any:
     """``obj`` with every tensor in its dicts, lists and tuples moved to the CPU (CPU tensors
     are kept as they are)."""
     if isinstance(obj, torch.Tensor):
-        return obj.detach().cpu() if obj.device.type != "cpu" else obj
+        return obj.detach().cpu() if obj.device != torch.device("cpu") else obj
     if isinstance(obj, dict):
         out = type(obj)((k, to_host(v)) for k, v in obj.items())
         if hasattr(obj, "_metadata"):          # a module's state_dict: its version records

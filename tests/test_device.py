@@ -277,3 +277,78 @@ def test_cuda_runs_and_agrees_with_the_cpu(tmp_path, name):
         states[dev] = [p.detach().cpu() for p in t.parameters()]
     for c, g in zip(states["cpu"], states["cuda"]):
         torch.testing.assert_close(g, c, rtol=1e-6, atol=1e-8)
+
+
+# ---------------------------------------------------------------------- a simulated second device
+from sim_device import SIM, DeviceMixError, SimulatedDevice, resident  # noqa: E402
+
+
+def test_the_simulated_device_refuses_what_cuda_refuses():
+    with SimulatedDevice() as sim:
+        w = torch.nn.Linear(3, 1, dtype=torch.float64).to(SIM)
+        assert resident(w.weight) and w.weight.device == SIM
+        x = torch.ones(4, 3, dtype=torch.float64)
+        with pytest.raises(DeviceMixError, match="mixed with host"):
+            w(x)                                                   # host input, resident weights
+        y = w(x.to(SIM))
+        assert resident(y) and resident(y * torch.tensor(2.0, dtype=torch.float64))   # 0-dim host scalar: fine
+        z = y.to(x.device)
+        assert not resident(z) and resident(y) and torch.equal(z, y.to(x.device))
+        with pytest.raises(DeviceMixError, match="mixed with host"):
+            y + torch.zeros(4, 1, dtype=torch.float64)             # the factory without device=
+        assert resident(y + torch.zeros(4, 1, dtype=torch.float64, device=y.device))
+        with pytest.raises(DeviceMixError, match="numpy"):
+            y.detach().numpy()
+        (g,) = torch.autograd.grad(w(x.to(SIM)).sum(), w.weight)
+        assert resident(g) and resident(y[torch.tensor([0, 2])])  # a host index into a resident tensor
+    assert len(sim.errors) == 3
+
+
+# PPO is left out: tensordict and torchrl's Collector decide their casts by device *type*, so to
+# them cpu:1 is the CPU and the simulation cannot see their transfers (the Collector's
+# policy_device/env_device split is torchrl's own documented path). Its construction is checked.
+SIM_CASES = ["nmdp_reinforce_rbf", "nmdp_reinforce_noiseless_mlp", "gauss_newton_rbf", "pi2_paper_rbf",
+             "pi2_reference_mlp", "pi2_reference_rbf_tv", "reinforce_rbf", "cartpole_mlp_nmdp_reinforce",
+             "candidates_ihd_natural", "candidates_fe_adam"]
+
+
+@pytest.mark.parametrize("name", SIM_CASES)
+def test_the_device_path_on_a_simulated_device_runs_and_gives_the_cpu_numbers(tmp_path, monkeypatch, name):
+    """The trainer built for ``cpu:1`` (the simulated GPU): its parameters are resident, no
+    operation mixes devices through the case's iterations, and the state (brought back to the
+    host) is bit-identical to the CPU run's, transfers and all."""
+    import nmdp_torch.trainers.base as base
+    from nmdp_torch.seeding import seed_everything
+    real = base.check_device
+    monkeypatch.setattr(base, "check_device",
+                        lambda device, algo, cpu_only=None, world_size=1: SIM if device == "cuda"
+                        else real(device, algo, cpu_only, world_size))
+    overrides, iterations = CASES[name]
+    cfg = compose(*overrides, "device=cuda")
+    seed_everything(int(cfg.seed))
+    with SimulatedDevice() as sim:
+        trainer = build_trainer(cfg, str(tmp_path))
+        assert trainer.device == SIM and all(resident(p) for p in trainer.parameters())
+        for it in range(iterations):
+            trainer.train_step(it)
+            trainer.iteration = it + 1
+        assert all(resident(p) for p in trainer.parameters())
+        trainer.save()                                         # written from the host
+    assert sim.calls > 0 and sim.errors == []
+    assert fingerprint(trainer.state_dict()) == REFERENCE[name]
+    ckpt = load_checkpoint(trainer.checkpoint_path)
+    assert all(not resident(p) for p in ckpt["state"].values() if isinstance(p, torch.Tensor))
+
+
+def test_ppo_builds_on_the_simulated_device(tmp_path, monkeypatch):
+    """Actor, critic and loss parameters resident; the Collector's dry run through the actor
+    (environment tensors handed over as they are) mixes nothing."""
+    import nmdp_torch.trainers.base as base
+    monkeypatch.setattr(base, "check_device", lambda *a, **k: SIM)
+    cfg = compose(*CASES["ppo_pendulum"][0], "device=cuda")
+    with SimulatedDevice() as sim:
+        trainer = build_trainer(cfg, str(tmp_path))
+        assert trainer.device == SIM and all(resident(p) for p in trainer.parameters())
+        loc, scale = trainer.head(torch.zeros(4, 2, dtype=torch.float64), torch.zeros(4, 1, dtype=torch.float64))
+        assert resident(loc) and resident(scale)
+    assert sim.calls > 0 and sim.errors == []

@@ -84,7 +84,8 @@ class MuJoCoEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         p = self.problem
-        command = tensordict.get("action").reshape(self.num_envs, p.m).to(D)
+        # MuJoCo's side of the boundary: the action in float64 on the CPU, whichever device sampled it
+        command = tensordict.get("action").reshape(self.num_envs, p.m).to("cpu", D)
         command = torch.maximum(torch.minimum(command, self._hi), self._lo)
         t = self._t.clamp_max(p.horizon - 1)
         applied = p.apply(command + self._noise[torch.arange(self.num_envs), t])

@@ -58,6 +58,10 @@ class GaussianHead(nn.Module):
                                     if policy.m > 1 else torch.tensor(float(init_log_std), dtype=torch.float64, device=dev))
 
     def forward(self, state: torch.Tensor, time: torch.Tensor):
+        # on the head's device whatever the Collector handed over (its dry run at construction
+        # passes the environment's tensors as they are)
+        dev = self.half_width.device
+        state, time = state.to(dev), time.to(dev)
         shape = state.shape[:-1]
         t = torch.round(time.reshape(-1) * self.policy.horizon).long().reshape(1, -1)
         raw = self.policy.raw(self.policy.theta.unsqueeze(0), state.reshape(1, -1, state.shape[-1]),
