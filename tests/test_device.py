@@ -352,3 +352,26 @@ def test_ppo_builds_on_the_simulated_device(tmp_path, monkeypatch):
         loc, scale = trainer.head(torch.zeros(4, 2, dtype=torch.float64), torch.zeros(4, 1, dtype=torch.float64))
         assert resident(loc) and resident(scale)
     assert sim.calls > 0 and sim.errors == []
+
+
+def test_evaluate_py_honours_device(tmp_path):
+    """A checkpoint evaluates with device=cpu; device=cuda without a GPU is refused in one line
+    (exit status 1) and leaves no evaluation folder."""
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    run = tmp_path / "train"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "problem=pendulum", "problem.horizon=20",
+                        "algo.iterations=1", "algo.num_rollouts=4", "progress=false", f"hydra.run.dir={run}"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=240, env=env)
+    assert r.returncode == 0, r.stderr
+    ev = lambda device, out: subprocess.run(
+        [sys.executable, os.path.join(ROOT, "evaluate.py"), f"checkpoint={run / 'checkpoint.pt'}", "num_rollouts=4",
+         "animate=false", f"device={device}", f"hydra.run.dir={out}"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=240, env=env)
+    ok = ev("cpu", tmp_path / "ev_cpu")
+    assert ok.returncode == 0, ok.stderr
+    assert "noiseless_cost" in json.load(open(tmp_path / "ev_cpu" / "metrics.json"))
+    if not CUDA:
+        bad = ev("cuda", tmp_path / "ev_cuda")
+        lines = [l for l in bad.stderr.splitlines() if l.strip()]
+        assert bad.returncode == 1 and len(lines) == 1 and "no CUDA device visible to torch" in lines[0]
+        assert not (tmp_path / "ev_cuda").exists()
