@@ -375,3 +375,44 @@ def test_evaluate_py_honours_device(tmp_path):
         lines = [l for l in bad.stderr.splitlines() if l.strip()]
         assert bad.returncode == 1 and len(lines) == 1 and "no CUDA device visible to torch" in lines[0]
         assert not (tmp_path / "ev_cuda").exists()
+
+
+def _run(overrides, iterations, tmp, device="cpu", sim=None):
+    from nmdp_torch.seeding import seed_everything
+    cfg = compose(*overrides, f"device={device}")
+    seed_everything(int(cfg.seed))
+    trainer = build_trainer(cfg, tmp)
+    for it in range(iterations):
+        trainer.train_step(it)
+        trainer.iteration = it + 1
+    if sim is not None:
+        assert trainer.device == SIM and all(resident(p) for p in trainer.parameters())
+    return fingerprint(trainer.state_dict())
+
+
+@pytest.mark.parametrize("overrides", [
+    ["problem=cartpole_lmdp", "formulation=ihd", "algo.num_trajectories=4", "algo.horizon=15", "algo.candidates=4",
+     "critic.epochs=2", "policy.hidden=[8]", "critic.hidden=[8]"],
+    ["problem=pendulum_lmdp", "formulation=ihd", "algo.num_trajectories=4", "algo.horizon=15", "algo.candidates=4",
+     "critic=lstd", "critic.features=fourier", "policy.hidden=[8]", "algo.network_dtype=float32"],
+    ["problem=arm2", "problem.horizon=12", "algo=nmdp_reinforce", "algo.num_rollouts=6", "algo.ls_rollouts=2"],
+    ["problem=arm2", "problem.horizon=12", "algo=gauss_newton", "algo.num_rollouts=6", "algo.ls_rollouts=2",
+     "policy.time_varying=true"],
+    ["problem=arm2", "problem.horizon=12", "algo=pi2", "algo.form=reference", "algo.num_rollouts=6",
+     "algo.linesearch=none"],
+    ["problem=acrobot", "problem.horizon=12", "algo=reinforce", "algo.num_rollouts=6", "algo.linesearch=noiseless"],
+], ids=["cartpole_lmdp_td", "pendulum_lmdp_lstd_float32", "arm2_nmdp_reinforce", "arm2_gauss_newton_tv",
+        "arm2_pi2_reference", "acrobot_reinforce"])
+def test_more_device_paths_on_the_simulated_device_match_the_cpu(tmp_path, monkeypatch, overrides):
+    """Models with several actuators, a general MuJoCo LMDP, LSTD beside a resident f_θ, float32
+    networks: the simulated-device run mixes nothing and equals the CPU run bit for bit."""
+    import nmdp_torch.trainers.base as base
+    cpu = _run(overrides, 2, str(tmp_path / "cpu"))
+    real = base.check_device
+    monkeypatch.setattr(base, "check_device",
+                        lambda device, algo, cpu_only=None, world_size=1: SIM if device == "cuda"
+                        else real(device, algo, cpu_only, world_size))
+    with SimulatedDevice() as sim:
+        on_sim = _run(overrides, 2, str(tmp_path / "sim"), "cuda", sim)
+    assert sim.calls > 0 and sim.errors == []
+    assert on_sim == cpu
