@@ -416,3 +416,32 @@ def test_more_device_paths_on_the_simulated_device_match_the_cpu(tmp_path, monke
         on_sim = _run(overrides, 2, str(tmp_path / "sim"), "cuda", sim)
     assert sim.calls > 0 and sim.errors == []
     assert on_sim == cpu
+
+
+@pytest.mark.parametrize("overrides", [
+    ["problem=pendulum", "problem.horizon=20", "algo.num_rollouts=4", "algo.iterations=2"],
+    ["problem=cartpole", "problem.horizon=12", "algo.num_rollouts=4", "algo.iterations=2"],
+    pytest.param(["problem=pendulum_lmdp", "formulation=fe", "algo.iterations=1", "algo.num_trajectories=4",
+                  "algo.horizon=20", "algo.candidates=4", "algo.eval_rollouts=4", "algo.eval_candidates=4",
+                  "critic.epochs=1", "policy.hidden=[8]", "critic.hidden=[8]"],
+                 marks=pytest.mark.slow),       # its final evaluation: 2000 steps under the simulator (~40 s)
+], ids=["pendulum_fh", "cartpole_fh", "pendulum_lmdp_fe"])
+def test_fit_save_and_evaluate_on_the_simulated_device(tmp_path, monkeypatch, overrides):
+    """The whole loop on the simulated device: fit (NaN guard, checkpoint, final metrics),
+    then evaluate.py's evaluate() with its figure; the checkpoint holds host tensors only."""
+    import nmdp_torch.trainers.base as base
+    from omegaconf import OmegaConf
+    monkeypatch.setattr(base, "check_device", lambda *a, **k: SIM)
+    cfg = compose(*overrides, "device=cuda")
+    eval_cfg = OmegaConf.create({"num_rollouts": 4, "seed": 0, "animate": False, "num_threads": 1, "device": "cuda"})
+    with SimulatedDevice() as sim:
+        trainer = build_trainer(cfg, str(tmp_path / "run"))
+        metrics = trainer.fit()
+        os.makedirs(tmp_path / "eval")
+        # the pendulum LMDP's figure solves the discretised problem on a grid (minutes): fit only
+        out = None if "problem=pendulum_lmdp" in overrides else trainer.evaluate(eval_cfg, str(tmp_path / "eval"))
+    assert sim.calls > 0 and sim.errors == []
+    assert metrics["iterations"] == int(cfg.algo.iterations) and (out is None or out.get("figure"))
+    ckpt = load_checkpoint(trainer.checkpoint_path)
+    leaves = [t for t in torch.utils._pytree.tree_leaves(ckpt["state"]) if isinstance(t, torch.Tensor)]
+    assert leaves and not any(resident(t) for t in leaves)
