@@ -445,3 +445,19 @@ def test_fit_save_and_evaluate_on_the_simulated_device(tmp_path, monkeypatch, ov
     ckpt = load_checkpoint(trainer.checkpoint_path)
     leaves = [t for t in torch.utils._pytree.tree_leaves(ckpt["state"]) if isinstance(t, torch.Tensor)]
     assert leaves and not any(resident(t) for t in leaves)
+
+
+def test_cuda_checks_on_a_machine_that_has_one(monkeypatch):
+    """What check_device says where torch does see GPUs (availability patched in): the index is
+    checked, and torchrun with CUDA is refused (gloo collectives on the CPU)."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    assert check_device("cuda", "ppo", None) == torch.device("cuda", 0)
+    assert check_device("cuda:1", "candidate_actor_critic", None) == torch.device("cuda", 1)
+    with pytest.raises(DeviceUnavailableError, match=r"torch sees 2 CUDA device\(s\) \(cuda:0 to cuda:1\)"):
+        check_device("cuda:2", "ppo", None)
+    with pytest.raises(ConfigError, match="under torchrun"):
+        check_device("cuda", "nmdp_reinforce", None, world_size=2)
+    with pytest.raises(ConfigError, match="runs on the CPU only"):
+        check_device("cuda", "analytic", "the LDS gains ...")
