@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import List
+from typing import List, Optional
 
 from .policies import Activation
 
@@ -47,6 +47,8 @@ class TDCriticConfig:
     lr: float = 3e-3
     epochs: int = 20                      # passes over each batch, targets recomputed per pass
     minibatch: int = 4096
+    normalize: bool = False               # fit (v − m)/s, m, s the λ-returns' mean and std (Pop-Art)
+    first_lam: Optional[float] = None     # λ of the first fit only (1.0: Monte Carlo returns); null: lam
 
 
 @dataclass

@@ -81,6 +81,7 @@ RANGES: dict[str, Range] = {
     "critic.memory_max_kl": ge(0), "critic.rbf_centres": ge(2), "critic.rbf_omega_max": gt(0),
     "critic.fourier_features": COUNT, "critic.fourier_bandwidth": gt(0),
     "critic.hidden": COUNT, "critic.lr": gt(0), "critic.epochs": COUNT, "critic.minibatch": COUNT,
+    "critic.first_lam": UNIT,
     # algo
     "algo.iterations": COUNT, "algo.lr": gt(0), "algo.num_trajectories": COUNT, "algo.horizon": COUNT,
     "algo.burn_in": ge(0), "algo.max_kl": gt(0), "algo.max_kl_final": gt(0), "algo.weight_decay": ge(0),

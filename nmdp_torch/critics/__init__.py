@@ -48,7 +48,8 @@ def build_tabular_critic(cfg: DictConfig, problem: TabularProblem, formulation: 
         net = mlp(problem.features.shape[1], list(cfg.hidden), 1, value(cfg.activation))
         return TDCritic(net, LookupFeatures(problem.features), formulation, lam=cfg.lam,
                         lr=cfg.lr, epochs=cfg.epochs, minibatch=cfg.minibatch,
-                        generator=generator(seed, "critic"))
+                        generator=generator(seed, "critic"),
+                        normalize=bool(cfg.get("normalize", False)), first_lam=cfg.get("first_lam"))
     raise ConfigError(f"critic={name} does not apply to tabular problems (exact, lstd, td)")
 
 
@@ -61,7 +62,8 @@ def build_continuous_critic(cfg: DictConfig, problem, formulation: Formulation, 
         torch.manual_seed(seed)
         net = mlp(problem.features(problem.start).shape[-1], list(cfg.hidden), 1, value(cfg.activation))
         return TDCritic(net, problem.features, formulation, lam=cfg.lam, lr=cfg.lr, epochs=cfg.epochs,
-                        minibatch=cfg.minibatch, generator=generator(seed, "critic"))
+                        minibatch=cfg.minibatch, generator=generator(seed, "critic"),
+                        normalize=bool(cfg.get("normalize", False)), first_lam=cfg.get("first_lam"))
     if name == "lstd":
         kind = value(cfg.features)
         if kind == "fourier":

@@ -504,9 +504,25 @@ class MuJoCoNMDP:
         self._pool.rollout(self.models(k), self._data, state, ctrl, skip_checks=True, nstep=1,
                            control_spec=_CTRL, initial_warmstart=None, state=out,
                            sensordata=np.empty((k, 1, self.model.nsensordata)), chunk_size=None)
-        if any(d.warning[bad].number for d in self._data):
+        if any(d.warning[bad].number for d in self._data) or self._was_reset(state, ctrl, out):
             # MuJoCo resets a diverged state to qpos0 and only warns: a wrong transition, never silent
             raise diverged("it reset a state to qpos0", float(np.abs(state[:, self.iv:self.iv + self.nv]).max()))
+
+    def _was_reset(self, state: np.ndarray, ctrl: np.ndarray, out: np.ndarray) -> bool:
+        """Rows whose successor is exactly one step from MuJoCo's reset state (qpos0, at rest, no
+        command) although they did not start there: the rollout's warning counters do not always
+        survive to be read above (measured: an acrobot state at |qvel| = 1e11 came back at rest,
+        with the counter at 0), so the reset is recognised by its result."""
+        if not hasattr(self, "_reset_next"):
+            d = mujoco.MjData(self.model)
+            rest = np.concatenate([d.qpos, d.qvel])
+            mujoco.mj_step(self.model, d)
+            self._reset_rest, self._reset_next = rest, np.concatenate([d.qpos, d.qvel])
+        hit = (out[:, 0, self.iq:self.iv + self.nv] == self._reset_next).all(1)
+        if not hit.any():
+            return False
+        at_rest = (state[:, self.iq:self.iv + self.nv] == self._reset_rest).all(1) & (ctrl[:, 0] == 0).all(1)
+        return bool((hit & ~at_rest).any())
 
     def step(self, qpos: torch.Tensor, qvel: torch.Tensor, applied: torch.Tensor):
         """One MuJoCo step of a batch (k, ·) under applied inputs (k, m) -> (qpos', qvel')."""
