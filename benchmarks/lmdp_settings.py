@@ -11,6 +11,7 @@ balancing (the tilt cannot cancel the noise for free), so this is evidence, not 
     python benchmarks/lmdp_settings.py                      # the shipped σ0 of cartpole and acrobot, 4 s, 8 starts
     python benchmarks/lmdp_settings.py --tasks acrobot --sigma0 0.2 0.4
     python benchmarks/lmdp_settings.py --diffusion          # one passive step's velocity spread per task
+    python benchmarks/lmdp_settings.py --integration        # acrobot: from which speed each integrator diverges
 
 Rows are merged into benchmarks/results/lmdp_settings.json by (task, σ0), so explored settings stay
 beside the shipped ones.
@@ -34,11 +35,14 @@ from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP, load_mjcf  # noqa: E402
 
 STATE_COSTS = {"cartpole": lmdp_tasks.cartpole_q, "acrobot": lmdp_tasks.acrobot_q}
 SHIPPED_SIGMA0 = {"cartpole": 1.5, "acrobot": 0.4}       # conf/problem/<task>_lmdp.yaml
+SHIPPED_DT = {"acrobot": 0.01}                           # problem.dt where it overrides the model's timestep
 
 
 def deterministic_limit(task: str, sigma0: float, seconds: float, starts: int, seed: int = 0) -> dict:
     q = STATE_COSTS[task]
     model = load_mjcf(task)
+    if task in SHIPPED_DT:
+        model.opt.timestep = SHIPPED_DT[task]
     dt = float(model.opt.timestep)
     rate = lambda qpos, qvel, u: q(qpos, qvel) / dt + (u ** 2).sum(-1) / (2 * sigma0 ** 2)
     T = int(round(seconds / dt))
@@ -48,7 +52,7 @@ def deterministic_limit(task: str, sigma0: float, seconds: float, starts: int, s
     u = torch.tensor(ref["controls"], dtype=torch.float64).reshape(1, T, problem.m)
     qpos, _ = problem.open_loop(u)
     down = float(problem.open_loop_cost(torch.zeros(1, T, problem.m))[0])
-    return {"task": task, "sigma0": sigma0, "seconds": seconds, "starts": starts,
+    return {"task": task, "sigma0": sigma0, "dt": dt, "seconds": seconds, "starts": starts,
             "J_swing": float(ref["J_star"]), "J_stay_down": down, "swing_pays": float(ref["J_star"]) < down,
             "final_qpos": [round(float(v), 4) for v in qpos[0, -1]], "max_abs_u": float(u.abs().max()),
             "distinct_optima": ref.get("distinct_optima"), "wall_s": time.perf_counter() - t0}
@@ -65,6 +69,37 @@ def passive_diffusion(task: str, sigma0: float = 1.0, draws: int = 20000) -> dic
             "qvel_std_per_step": [round(float(x), 3) for x in nxt[:, p.nq:].std(0)]}
 
 
+def integration_limits(task: str = "acrobot", sigma0: float = 0.4, speeds=(20, 30, 35, 40, 50, 60),
+                       trials: int = 20, seconds: float = 10.0) -> list[dict]:
+    """How many of ``trials`` runs of P0's noise (σ0) diverge within ``seconds`` from the hanging
+    pose with the shoulder at each speed, per integrator and timestep: the speeds a policy may
+    reach before the simulation stops being the model (MuJoCo resets a diverged state to qpos0)."""
+    import mujoco
+    import numpy as np
+    rng = np.random.default_rng(0)
+    rows = []
+    for integ in ("EULER", "IMPLICIT", "IMPLICITFAST", "RK4"):
+        for dt in (0.02, 0.01):
+            m = load_mjcf(task)
+            m.opt.integrator, m.opt.timestep = getattr(mujoco.mjtIntegrator, "mjINT_" + integ), dt
+            m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL
+            row = {"integrator": integ.lower(), "dt": dt}
+            for v0 in speeds:
+                bad = 0
+                for _ in range(trials):
+                    d = mujoco.MjData(m)
+                    d.qpos[:2], d.qvel[:2] = [0.3, -0.17], [v0, -3.0]
+                    for _ in range(int(round(seconds / dt))):
+                        d.ctrl[:] = rng.normal(size=m.nu) * sigma0 / np.sqrt(dt)
+                        mujoco.mj_step(m, d)
+                        if not np.abs(d.qvel).max() < 1e3 or d.time == 0.0:     # diverged (or reset)
+                            bad += 1
+                            break
+                row[f"diverged_from_{v0}"] = f"{bad}/{trials}"
+            rows.append(row)
+    return rows
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", nargs="+", default=["cartpole", "acrobot"])
@@ -72,8 +107,14 @@ def main(argv=None) -> None:
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--starts", type=int, default=8)
     ap.add_argument("--diffusion", action="store_true", help="only the passive one-step velocity spread per task")
+    ap.add_argument("--integration", action="store_true", help="only the acrobot's divergence speeds per integrator")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.integration:
+        rows = integration_limits()
+        print(table(rows, list(rows[0])))
+        print(write_results("lmdp_integration", {"task": "acrobot", "sigma0": 0.4, "rows": rows}))
+        return
     if args.diffusion:
         rows = [passive_diffusion(t) for t in ("pendulum", "cartpole", "acrobot")]
         print(table(rows, ["task", "sigma0", "dt", "qvel_std_per_step"]))
@@ -89,7 +130,7 @@ def main(argv=None) -> None:
     rows.sort(key=lambda r: (r["task"], r["sigma0"]))
     for r in rows:
         r["shipped"] = SHIPPED_SIGMA0.get(r["task"]) == r["sigma0"]
-    print(table(rows, ["task", "sigma0", "shipped", "seconds", "J_swing", "J_stay_down", "swing_pays", "final_qpos",
+    print(table(rows, ["task", "sigma0", "dt", "shipped", "seconds", "J_swing", "J_stay_down", "swing_pays", "final_qpos",
                        "max_abs_u", "distinct_optima", "wall_s"]))
     print(write_results("lmdp_settings", {"rows": rows}))
 

@@ -200,6 +200,21 @@ def test_a_diverged_simulation_is_an_error_not_a_reset():
     assert torch.isfinite(ok).all()
 
 
+def test_a_diverged_state_before_sane_ones_is_an_error():
+    """The rollout's warning counter does not survive the rows stepped after the diverged one
+    (measured: the reset came back at rest, counter 0); the reset is recognised by its result.
+    A state that is at rest at qpos0 with no command, whose successor is the same, still steps."""
+    from nmdp_torch.errors import SimulationError
+    acro = MuJoCoLMDP(load_mjcf("acrobot"), lambda q, v: q[..., 0] * 0, sigma0=1.0)
+    x = torch.zeros(64, 4, dtype=D)
+    x[:, 0] = 0.3
+    x[0, 2:] = torch.tensor([1e11, -1e11], dtype=D)
+    with pytest.raises(SimulationError, match="integration diverged"):
+        acro.step(x, torch.zeros(64, 1, dtype=D))
+    rest = acro.step(torch.zeros(3, 4, dtype=D), torch.zeros(3, 1, dtype=D))
+    assert torch.equal(rest, torch.zeros(3, 4, dtype=D))
+
+
 def test_a_diverged_finite_horizon_step_is_an_error_too():
     from nmdp_torch.errors import SimulationError
     from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP

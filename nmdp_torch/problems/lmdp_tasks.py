@@ -37,9 +37,17 @@ def cartpole_upright(qpos, qvel):
 
 
 def acrobot_q(qpos, qvel):
-    """(2 + cos q1 + cos(q1 + q2)) per step: 4 hanging straight down (200 per second), 0 with both
-    links upright (the tip height, shifted). Large, because the acrobot's σ0 must be small: its
-    light elbow makes the passive velocity diffusion ~85× the cart-pole pole's at equal σ0, and with
-    σ0 small the elbow torque a swing-up needs is expensive in KL."""
+    """½ (2 + cos q1 + cos(q1 + q2)) + (1 − exp(−|q̇|²/(2 · 10²))) per step of dt = 0.01: 2 hanging
+    straight down at rest (200 per second), 0 with both links upright at rest. Large, because the
+    acrobot's σ0 must be small: its light elbow makes the passive velocity diffusion ~85× the
+    cart-pole pole's at equal σ0, and with σ0 small the elbow torque a swing-up needs is expensive
+    in KL.
+
+    The bounded speed term (|q̇| in rad/s; +0.12 per step at 5 rad/s, +0.4 at 10, → +1 spinning)
+    makes spinning cost what hanging costs: without it the tip height averages out on links
+    spinning at any speed, the learner found that cheap loop (the shoulder at 35–45 rad/s), and
+    there MuJoCo's Euler integration diverges (docs/mujoco_lmdp.md). Bounded, as the cart-pole's
+    cart term, so that a wandering policy's cost stays light-tailed."""
     q1, q2 = qpos[..., 0], qpos[..., 1]
-    return 2 + torch.cos(q1) + torch.cos(q1 + q2)
+    speed2 = (qvel ** 2).sum(-1)
+    return 0.5 * (2 + torch.cos(q1) + torch.cos(q1 + q2)) + (1 - torch.exp(-speed2 / (2 * 10.0 ** 2)))
