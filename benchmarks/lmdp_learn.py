@@ -62,15 +62,25 @@ def evaluate(trainer, policy, num: int, seed: int, horizon: int | None) -> dict:
                                          torch.Generator().manual_seed(seed), burn_in=f.burn_in(int(a.eval_burn_in)),
                                          keep_candidates=False)
     J, se = batch_objective(traj, f)
-    up = upright(trainer.cfg.problem.name, traj.states[:, :-1]).double()
+    x = traj.states[:, :-1]
+    up = upright(trainer.cfg.problem.name, x).double()
     late = int(round(4.0 / p.dt))
-    return {"J": J, "se": se, "horizon": H, "rollouts": num,
-            "reached_upright": float(up.amax(1).mean()),
-            "upright_time_after_4s": float(up[:, late:].mean()) if up.shape[1] > late else None,
-            "max_abs_qvel": float(traj.states[..., p.nq:].abs().max())}
+    out = {"J": J, "se": se, "horizon": H, "rollouts": num,
+           "reached_upright": float(up.amax(1).mean()),
+           "upright_time_after_4s": float(up[:, late:].mean()) if up.shape[1] > late else None,
+           "max_abs_qvel": float(traj.states[..., p.nq:].abs().max()),
+           "mean_abs_qvel_after_4s": [float(v) for v in x[:, late:, p.nq:].abs().mean((0, 1))],
+           "state_cost_per_step_after_4s": float(p.q(x[:, late:]).mean()),
+           "kl_per_step": float(traj.kl.mean())}
+    if trainer.cfg.problem.name.startswith("acrobot"):     # which link points up, after 4 s
+        q1, q2 = x[:, late:, 0], x[:, late:, 1]
+        out["upper_link_up_after_4s"] = float((torch.cos(q1) < -0.9).double().mean())
+        out["lower_link_up_after_4s"] = float((torch.cos(q1 + q2) < -0.9).double().mean())
+    return out
 
 
-def run_seed(task: str, seed: int, iterations: int, overrides, eval_rollouts: int, eval_horizon: int | None) -> dict:
+def run_seed(task: str, seed: int, iterations: int, overrides, eval_rollouts: int, eval_horizon: int | None,
+             save_dir: str | None = None) -> dict:
     torch.set_num_threads(1)
     trainer = build(task, seed, iterations, overrides)
     import nmdp_torch.trainers.candidates as C
@@ -101,6 +111,10 @@ def run_seed(task: str, seed: int, iterations: int, overrides, eval_rollouts: in
         C.sample_candidate_trajectories = orig
     train_s = time.perf_counter() - t0
     trained = evaluate(trainer, trainer.policy, eval_rollouts, 10_000 + seed, eval_horizon) if error is None else None
+    if save_dir:
+        os.makedirs(save_dir, exist_ok=True)
+        torch.save({"policy": trainer.policy.state_dict(), "critic": trainer.critic.state_dict(),
+                    "overrides": list(overrides)}, os.path.join(save_dir, f"{task}_seed{seed}.pt"))
     passive = evaluate(trainer, Passive(), eval_rollouts, 10_000 + seed, eval_horizon)
     return {"seed": seed, "iterations_done": len(curve), "error": error, "train_s": train_s,
             "trained": trained, "passive": passive, "curve": curve}
@@ -111,19 +125,21 @@ def plot(results: list[dict], path: str, title: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
-    for r in results:
+    for k, r in enumerate(results):
         it = [c["iteration"] for c in r["curve"]]
-        ax[0].plot(it, [c["objective"] for c in r["curve"]], label=f"seed {r['seed']}")
+        ax[0].plot(it, [c["objective"] for c in r["curve"]], label=f"seed {r['seed']}: rollouts of the iteration")
         ax[1].plot(it, [c["upright_fraction"] for c in r["curve"]], label=f"seed {r['seed']}")
         if r["trained"]:
-            ax[0].errorbar([it[-1]], [r["trained"]["J"]], yerr=[2 * r["trained"]["se"]], fmt="o", color="k", ms=3)
-        ax[0].axhline(r["passive"]["J"], ls="--", color="gray", lw=0.8)
+            ax[0].errorbar([it[-1] + 1.5 * k], [r["trained"]["J"]], yerr=[2 * r["trained"]["se"]], fmt="o", color="k",
+                           ms=3, label="final policy, full evaluation ± 2 se" if k == 0 else None)
+        ax[0].axhline(r["passive"]["J"], ls="--", color="gray", lw=0.8,
+                      label="P0 (f = 0), full evaluation" if k == 0 else None)
     ax[0].set_xlabel("iteration")
-    ax[0].set_ylabel("J (rollouts of the iteration; dots: final evaluation ± 2 se)")
-    ax[0].set_title(f"{title}\n(dashed: passive P0)", fontsize=9)
+    ax[0].set_ylabel("J")
+    ax[0].set_title(f"{title}\niteration curves: the batch's own (truncated) estimate", fontsize=9)
     ax[1].set_xlabel("iteration")
     ax[1].set_ylabel("fraction of visited states upright")
-    ax[0].legend(fontsize=8)
+    ax[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -138,11 +154,24 @@ def main(argv=None) -> None:
     ap.add_argument("--eval-rollouts", type=int, default=128)
     ap.add_argument("--eval-horizon", type=int, default=None, help="default: the trainer's (IHD: γ^t < 1e-3)")
     ap.add_argument("--name", default=None)
+    ap.add_argument("--save", default=None, help="a folder for each seed's final policy and critic (state dicts)")
+    ap.add_argument("--combine", nargs="+", default=None,
+                    help="no training: merge these results/NAME.json (same task and overrides) into --name")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides after --")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     name = args.name or f"{args.task}_learn"
-    results = [run_seed(args.task, s, args.iterations, args.overrides, args.eval_rollouts, args.eval_horizon)
+    if args.combine:
+        import json
+        parts = [json.load(open(os.path.join(RESULTS, f"{n}.json"))) for n in args.combine]
+        if len({(p["task"], tuple(p["overrides"]), p["iterations"]) for p in parts}) != 1:
+            raise SystemExit("--combine: the runs differ in task, overrides or iterations")
+        results = [r for p in parts for r in p["results"]]
+        png = plot(results, os.path.join(RESULTS, f"{name}.png"), f"{parts[0]['task']}: {' '.join(parts[0]['overrides'])}")
+        print(write_results(name, {**{k: parts[0][k] for k in ("task", "overrides", "iterations", "eval_rollouts")},
+                                   "combined_from": args.combine, "results": results, "figure": png}))
+        return
+    results = [run_seed(args.task, s, args.iterations, args.overrides, args.eval_rollouts, args.eval_horizon, args.save)
                for s in args.seeds]
     rows = [{"seed": r["seed"], "iterations": r["iterations_done"],
              "J_trained": None if r["trained"] is None else f"{r['trained']['J']:.2f} ± {r['trained']['se']:.2f}",
