@@ -50,7 +50,7 @@ def test_normalised_critic_is_scale_equivariant(form):
     """Costs ×1000 give values ×1000: the normalised fit is the same fit in units of the returns'
     spread, so it is as good at values ~10⁴ as at ~10 (up to the untrained network's output, ~0.1
     in v's units before the first fit, the first bootstrap targets); the plain critic is not (Adam
-    moves its output by ~lr per step whatever the scale)."""
+    moves its output by a roughly fixed amount per step whatever the targets' scale)."""
     data = _Batches(form)
     p = data.problem
     batches = [data.batch(k, 96) for k in range(4)]

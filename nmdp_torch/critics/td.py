@@ -14,9 +14,9 @@ and s the mean and standard deviation of the current λ-returns, re-estimated be
 while the function v is kept exactly (the last linear layer absorbs the change: Pop-Art, van
 Hasselt et al. 2016). The class of functions and each pass's least-squares minimiser are those
 of the plain critic (the loss is the plain one divided by s²), so the TD fixed point is the
-same; what changes is that Adam's steps, which move the output by ~lr per step whatever its
-scale, now move it in units of s. Without it a task whose values are ~800 (acrobot_lmdp: q = 4
-per step, γ = 0.995) needs ~10⁵ Adam steps before v reaches its level. ``first_lam``: the λ of
+same; what changes is that Adam's steps, which move the output by a roughly fixed amount whatever
+the targets' scale, now move it in units of s. Without it the former acrobot_lmdp (values ~800)
+gained ~30 per fit of 160 steps (docs/mujoco_lmdp.md). ``first_lam``: the λ of
 the first fit only (1.0: Monte Carlo returns of the initial policy, bootstrapped only where a
 rollout is cut), a warm start that does not wait for TD's contraction (γ(1−λ)/(1−γλ) = 0.95 per
 pass at γ = 0.995, λ = 0.9) to carry the values in from the bootstrap.
