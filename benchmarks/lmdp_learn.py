@@ -72,6 +72,8 @@ def evaluate(trainer, policy, num: int, seed: int, horizon: int | None) -> dict:
            "mean_abs_qvel_after_4s": [float(v) for v in x[:, late:, p.nq:].abs().mean((0, 1))],
            "state_cost_per_step_after_4s": float(p.q(x[:, late:]).mean()),
            "kl_per_step": float(traj.kl.mean())}
+    if f.first_exit:
+        out["exit_fraction"] = float(traj.exited.double().mean())
     if trainer.cfg.problem.name.startswith("acrobot"):     # which link points up, after 4 s
         q1, q2 = x[:, late:, 0], x[:, late:, 1]
         out["upper_link_up_after_4s"] = float((torch.cos(q1) < -0.9).double().mean())
