@@ -45,6 +45,7 @@ import torch
 
 from ..formulation import Formulation
 from ..problems.tabular import TabularProblem, reachable_to
+from ..problems.successors import segment_logsumexp
 from . import linalg
 from .linalg import FactorizationTooLarge, SingularSystemError, SparseSystem
 
@@ -81,10 +82,38 @@ def step_cost(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
 
 
 def kl_per_state(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
-    pi = torch.exp(log_pi)
-    # π log(π/p0) → 0 as π → 0; guard 0·(−inf)
-    terms = torch.where(pi > 0, pi * (log_pi - problem.log_p0), torch.zeros_like(pi))
-    return torch.zeros(problem.n, dtype=pi.dtype).index_add(0, problem.edge_row, terms)
+    """KL(Π(·|x) ‖ P0(·|x)) with relative, not absolute, accuracy.
+
+    Σ π log(π/p0) carries an absolute rounding error of ~1e-16 (log π is normalised only to
+    rounding), which a state that almost never leaves multiplies by its exit time: measured,
+    J(Π*) off by 3e-3 where every exact value is 1 (exit times of 1e13 steps). With
+    d = log(π/p0) and c = d on each row's most likely edge, the KL of the row's normalised policy is
+    Σ π̂ (d − c) − log Σ p0 e^{d−c}, π̂ = p0 e^{d−c}/Z, and log Z = log1p(Σ p0 expm1(d − c))
+    (P0's rows taken as exactly stochastic, as the jump-chain systems do), so a policy close to
+    P0 gets a KL close to 0 in relative terms, and exactly 0 at P0 itself."""
+    n, row = problem.n, problem.edge_row
+    lp = log_pi.detach().to(torch.float64)
+    d = lp - problem.log_p0
+    d = torch.where(torch.isfinite(d), d, torch.full_like(d, -torch.inf))
+    # c: the ratio on each row's most likely edge, so that δ = 0 where the policy's mass is
+    top = torch.full((n,), -torch.inf, dtype=d.dtype).scatter_reduce(0, row, lp, reduce="amax", include_self=True)
+    on_top = torch.where(lp == top[row], d, torch.full_like(d, -torch.inf))
+    c = torch.full((n,), -torch.inf, dtype=d.dtype).scatter_reduce(0, row, on_top, reduce="amax", include_self=True)
+    c = torch.where(torch.isfinite(c), c, torch.zeros_like(c))
+    delta = d - c[row]
+    p0 = torch.exp(problem.log_p0)
+    with torch.no_grad():
+        big = delta > 1.0     # p0·expm1(δ) without overflowing e^δ where p0 is tiny
+        excess = torch.where(big, torch.exp(problem.log_p0 + delta.clamp_max(700.0)) - p0, p0 * torch.expm1(delta.clamp_max(1.0)))
+    # log1p form where Z is near 1 (no cancellation); logsumexp where Z is far from 1
+    near_one = torch.zeros(n, dtype=d.dtype).index_add(0, row, excess)
+    log_z = torch.where(near_one.abs() < 0.5, torch.log1p(near_one.clamp(-0.5, 0.5)),
+                        segment_logsumexp(problem.log_p0 + delta, row, n))
+    pi_hat = torch.exp(problem.log_p0 + delta - log_z[row])
+    # π̂ (d − c) → 0 as π̂ → 0; guard 0·(−inf)
+    terms = torch.where(pi_hat > 0, pi_hat * delta, torch.zeros_like(pi_hat))
+    kl = torch.zeros(n, dtype=d.dtype).index_add(0, row, terms) - log_z
+    return kl.clamp_min(0.0)
 
 
 def escape_probability(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
@@ -346,6 +375,16 @@ class _ExitSystem:
                 raise NumericalError("a policy-evaluation solve returned values below their one-step cost")
         if self._gth is None and np.all(b >= 0):
             xk = self._forward_checked(bk, xk)
+        beyond = ~np.isfinite(xk) & ~self.bad
+        if beyond.any():
+            # values past float64's range (expected exit times beyond ~1e300 steps; GTH's
+            # triangular solves then also meet 0·inf): with non-negative costs +inf is an
+            # upper bound, flagged like the untrusted states; otherwise there is no answer
+            if not np.all(b >= 0):
+                raise NumericalError(f"policy evaluation: the values of {int(beyond.sum())} states are beyond "
+                                     "float64's range and their costs have mixed signs")
+            self.bad |= beyond
+            self.method = self.method + "+inf" if not self.method.endswith("+inf") else self.method
         x = np.full(self.m, np.inf)
         x[self.keep] = np.where(self.bad, np.inf, xk)
         if np.all(np.isfinite(xk)):
@@ -402,7 +441,11 @@ class _ExitSystem:
         y0 = None if guess is None else guess[self.keep] * self.Dk
         y = self._solve(source[self.keep], transpose=True, x0=y0)
         out = np.full(self.m, np.nan)
-        out[self.keep] = np.where(self.bad, np.inf, y / self.Dk)
+        with np.errstate(over="ignore"):
+            out[self.keep] = np.where(self.bad, np.inf, y / self.Dk)
+        if np.isnan(out[self.keep]).any():
+            raise NumericalError("policy evaluation: the expected visits are beyond float64's range "
+                                 "(expected exit times beyond ~1e300 steps)")
         out[self.infinite] = np.where(source[self.infinite] > 0, np.inf, np.nan)
         return out
 
@@ -445,18 +488,23 @@ def gth_factor(A: np.ndarray, exit_prob: np.ndarray) -> tuple[np.ndarray, np.nda
 def gth_solve(L: np.ndarray, U: np.ndarray, b: np.ndarray, transpose: bool = False) -> np.ndarray:
     """Solve with GTH factors; b is split into its signs so each triangular solve is
     subtraction-free."""
-    from scipy.linalg import solve_triangular
     out = np.zeros_like(b, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):   # values past float64: the caller flags them
+        return _gth_solve_signed(L, U, b, transpose, out)
+
+
+def _gth_solve_signed(L, U, b, transpose, out):
+    from scipy.linalg import solve_triangular
     for sign in (1.0, -1.0):
         part = np.maximum(sign * b, 0.0)
         if not part.any():
             continue
         if transpose:   # Aᵀ = Uᵀ Lᵀ
-            y = solve_triangular(U, part, trans="T", lower=False)
-            x = solve_triangular(L, y, trans="T", lower=True, unit_diagonal=True)
+            y = solve_triangular(U, part, trans="T", lower=False, check_finite=False)
+            x = solve_triangular(L, y, trans="T", lower=True, unit_diagonal=True, check_finite=False)
         else:
-            y = solve_triangular(L, part, lower=True, unit_diagonal=True)
-            x = solve_triangular(U, y, lower=False)
+            y = solve_triangular(L, part, lower=True, unit_diagonal=True, check_finite=False)
+            x = solve_triangular(U, y, lower=False, check_finite=False)
         out += sign * x
     return out
 

@@ -231,7 +231,22 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
     if not (np.all(np.isfinite(scaled)) and np.all(np.isfinite(b))):
         v[torch.from_numpy(N)] = float("nan")
         return None, v
-    A = sp.identity(N.size, format="csr") - sp.csr_matrix((scaled, (PNN.row, PNN.col)), shape=(N.size, N.size))
+    # The diagonal 1 − e^{−q_i} P0_ii cancels catastrophically at a nearly absorbing state with
+    # q_i ≈ 0 (P0_ii = 1 − 1e-12 keeps 4 digits of 1 − P0_ii, and A⁻¹ amplifies that by the
+    # exit time). Form it as −expm1(−q_i) + e^{−q_i} Σ_{j≠i} P0_ij instead, from the edges
+    # (P0_ii taken as 1 − Σ_{j≠i} P0_ij, as the jump-chain evaluator does).
+    loops = PNN.row == PNN.col
+    if loops.any():
+        Pc = P.tocoo()
+        off = np.bincount(Pc.row[Pc.row != Pc.col], Pc.data[Pc.row != Pc.col], problem.n)[N]
+        r = PNN.row[loops]
+        with np.errstate(over="ignore", under="ignore"):
+            diag = np.ones(N.size)
+            diag[r] = -np.expm1(-qN[r]) + np.exp(-qN[r]) * off[r]
+        scaled = np.where(loops, 0.0, scaled)
+    else:
+        diag = np.ones(N.size)
+    A = sp.diags(diag, format="csr") - sp.csr_matrix((scaled, (PNN.row, PNN.col)), shape=(N.size, N.size))
     y = SparseSystem(A).solve(b)
     good = np.isfinite(y) & (y > Z_MIN) & (y < 1.0 / Z_MIN)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -255,6 +270,8 @@ def _ih_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     for attempt in range(3):
         # Inverse iteration settles components from the cheapest states outward: fit the
         # path costs to the inner half of what has settled, then retry with that scaling.
+        if not bool(torch.isfinite(partial).any()):
+            break         # nothing settled to fit a scaling to: Newton from the path costs
         settled = torch.isfinite(partial) & (partial < 0.5 * float(partial[torch.isfinite(partial)].max()))
         ok = settled & (path > 1.0)
         alpha = float((partial[ok] * path[ok]).sum() / (path[ok] ** 2).sum()) if bool(ok.any()) else 1.0
@@ -367,11 +384,15 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
     res = residual(v, rho)
     best = (res, v, rho)
     it = stalled = 0
+    # IHD's Bellman map contracts by γ, so a residual r leaves an error up to r/(1 − γ) in v
+    # (measured: residual 5e-11 at γ = 0.999 was 5e-8 off): aim at tol·(1 − γ) so that the
+    # error, not just the residual, is at tol
+    target = tol * (1.0 - formulation.gamma) if formulation.discounted else tol
     while it < max_newton:
         scale = max(1.0, float(v.abs().max()))
         # near rounding the residual jitters instead of shrinking: stop once it has not
         # improved for 3 steps (far from it, Newton may well raise the residual for a while)
-        if res <= tol * scale or (stalled >= 3 and best[0] <= 1e-6 * scale):
+        if res <= target * scale or (stalled >= 3 and best[0] <= 1e-6 * scale):
             break
         ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma, visitation=False, v0=v)
         if not bool(torch.isfinite(ev.v).all()):

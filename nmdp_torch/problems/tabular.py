@@ -14,6 +14,8 @@ Conventions (``docs/MATH.md`` §1–2):
 
 from __future__ import annotations
 
+import math
+
 import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -194,6 +196,60 @@ class TabularProblem:
             second = int(np.flatnonzero(labels == closed[1])[0])
             raise ProblemError("P0", f"the passive chain has {closed.size} closed classes; the average-cost "
                                "formulation needs exactly one (state shown starts the second)", second)
+        if self.cost_type == "lmdp":
+            self._validate_closed_class_cheapest(P, labels, int(closed[0]))
+
+    def _validate_closed_class_cheapest(self, P: sp.coo_matrix, labels: np.ndarray, closed: int) -> None:
+        """An average-cost LMDP has a finite differential value only if staying in the closed
+        class is strictly cheaper than staying forever among transient states (docs/MATH.md §2):
+        z solves λz = Gz, G = diag(e^{−q}) P0, and with the states ordered transient-first G is
+        block-triangular, so a positive z exists iff the closed class's Perron root beats every
+        transient component's. Otherwise the optimum lingers in that component (at the cost rate
+        −log of its root, plus a vanishing KL) and v is infinite on the closed class. Collatz–
+        Wielandt bounds (a component's root lies between its smallest and largest row sum) settle
+        most cases; components they leave open get their root by a dense eigensolve."""
+        q = self.q.numpy()
+        inside = labels[P.row] == labels[P.col]
+        # log row sums of G restricted to each state's own component (−inf: no edge stays inside)
+        with np.errstate(divide="ignore"):
+            log_r = -q + np.log(np.bincount(P.row[inside], P.data[inside], self.n))
+        ncomp = int(labels.max()) + 1
+        lo = np.full(ncomp, np.inf)
+        hi = np.full(ncomp, -np.inf)
+        np.minimum.at(lo, labels, log_r)
+        np.maximum.at(hi, labels, log_r)
+        closed_lo = lo[closed]
+        suspects = [c for c in np.flatnonzero(hi >= closed_lo) if c != closed]
+        if not suspects:
+            return
+
+        def log_root(c: int) -> float | None:
+            idx = np.flatnonzero(labels == c)
+            if idx.size > 2000:
+                return None            # too large to settle here; the solver still verifies its answer
+            if lo[c] == hi[c]:
+                return float(lo[c])    # equal row sums: that is the root
+            local = -np.ones(self.n, dtype=np.int64)
+            local[idx] = np.arange(idx.size)
+            e = inside & (labels[P.row] == c)
+            shift = float(q[idx].min())
+            G = np.zeros((idx.size, idx.size))
+            np.add.at(G, (local[P.row[e]], local[P.col[e]]), P.data[e] * np.exp(shift - q[P.row[e]]))
+            rho = float(np.max(np.abs(np.linalg.eigvals(G))))
+            return math.log(rho) - shift if rho > 0 else -math.inf
+
+        root_closed = log_root(closed)
+        if root_closed is None:
+            return
+        for c in suspects:
+            root = log_root(c)
+            if root is not None and root >= root_closed - 1e-12 * max(1.0, abs(root_closed)):
+                first = int(np.flatnonzero(labels == c)[0])
+                raise ProblemError("q", f"average cost: the transient states of this state's component can stay "
+                                   f"among themselves forever at cost rate {-root:.6g}, not more than the closed "
+                                   f"class's {-root_closed:.6g}, so the optimum never settles in the closed class "
+                                   "and its differential value is infinite there; make staying in the closed "
+                                   "class strictly cheapest, or use formulation=ihd or fe", first)
 
 
 def _first_bad(name: str, mask: torch.Tensor, what: str) -> None:

@@ -1,0 +1,176 @@
+"""Exact solvers and evaluator at the edges of float64 (docs/MATH.md §2a).
+
+Each case was found by fuzzing ``lmdp.solve`` and ``evaluate_policy`` against 50-digit
+(mpmath) and independent log-space value-iteration references: a small Bellman residual that
+hid a forward error (IHD at γ → 1, nearly absorbing zero-cost states), values past float64's
+range that came back as NaN, an average-cost problem with no finite differential value that
+passed validation, and a start that crashed instead of falling through to Newton.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from nmdp_torch.errors import ProblemError
+from nmdp_torch.exact import lmdp
+from nmdp_torch.exact.evaluation import NumericalError, evaluate_policy
+from nmdp_torch.problems.tabular import make_problem
+
+
+def lazy_ring(seed: int, n: int | None, q_mode: str):
+    """A ring whose states almost never move (self-loops 1 − 1e-6 … 1 − 1e-3); ``n=None``
+    draws the size as the fuzzer that found these cases did."""
+    rng = np.random.default_rng(seed)
+    replay = n is None
+    if replay:
+        n = int(rng.choice([8, 15, 24, 60, 150, 400]))
+    P = np.eye(n) + np.roll(np.eye(n), 1, 1) * 10.0 ** rng.uniform(-6, -3, n)[:, None] \
+        + np.roll(np.eye(n), -1, 1) * 10.0 ** rng.uniform(-6, -3, n)[:, None]
+    P /= P.sum(1, keepdims=True)
+    if replay:     # the fuzzer drew every cost family, then kept one
+        drawn = [rng.uniform(0, 5, n), rng.uniform(50, 300, n), rng.uniform(0, 1, n) * (rng.uniform(size=n) < .2) * 500,
+                 10.0 ** rng.uniform(-6, 2, n)]
+        q = drawn[3] if q_mode == "span" else drawn[2]
+    else:
+        q = 10.0 ** rng.uniform(-6, 2, n) if q_mode == "span" else \
+            rng.uniform(0, 1, n) * (rng.uniform(size=n) < .2) * 500
+    return P, q, rng.dirichlet(np.ones(n))
+
+
+def log_space_value_iteration(P, q, gamma, tol=1e-15, max_iterations=2_000_000):
+    """v = q − log Σ P e^{−γv}, dense, float64, independent of the package's solvers."""
+    logP = np.where(P > 0, np.log(np.where(P > 0, P, 1.0)), -np.inf)
+    v = q.copy()
+    for _ in range(max_iterations):
+        a = logP - gamma * v[None, :]
+        m = a.max(1)
+        new = q - (m + np.log(np.exp(a - m[:, None]).sum(1)))
+        done = np.max(np.abs(new - v)) < tol * max(1.0, np.abs(new).max())
+        v = new
+        if done:
+            return v
+    raise AssertionError("reference value iteration did not converge")
+
+
+def test_ihd_value_is_accurate_not_only_its_residual():
+    """At γ = 0.999 a Bellman residual r allows an error r/(1 − γ): Newton now aims at the
+    error (before: residual 5e-11 accepted, v off by 5e-8)."""
+    gamma = 0.999
+    P, q, mu0 = lazy_ring(1019, None, "span")
+    problem = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(len(q), bool)).validate("ihd", gamma)
+    sol = lmdp.solve(problem, "ihd", gamma)
+    ref = log_space_value_iteration(P, q, gamma)
+    assert np.max(np.abs(sol.v.numpy() - ref)) <= 2e-10 * max(1.0, np.abs(ref).max())
+
+
+def test_nearly_absorbing_zero_cost_states_keep_their_value():
+    """States that stay put with probability 1 − 1e-13 at zero cost, then exit at cost 1: every
+    v is exactly 1. The z system's diagonal 1 − e^{−q}P0(x|x) is formed from the edges that
+    leave, not by subtraction (which kept 3 digits of 1e-13)."""
+    n, eps = 6, 1e-13
+    P = np.zeros((n, n))
+    for i in range(n - 1):
+        P[i, i], P[i, i + 1] = 1 - eps, eps
+    P[-1, -1] = 1.0
+    q = np.zeros(n)
+    q[-1] = 1.0
+    T = np.zeros(n, bool)
+    T[-1] = True
+    problem = make_problem(sp.csr_matrix(P), q, np.full(n, 1 / n), T).validate("fe")
+    sol = lmdp.solve(problem, "fe")
+    assert np.max(np.abs(sol.v.numpy() - 1.0)) <= 1e-9
+    ev = evaluate_policy(problem, sol.log_pi, "fe")
+    assert abs(ev.objective - sol.objective) <= 1e-9
+
+
+def test_values_beyond_float64_are_flagged_infinite_never_nan():
+    """A tilted policy whose expected exit time is beyond 1e300 steps: GTH's triangular solves
+    met 0·inf and J came back NaN. Such states are now +inf (an upper bound) and listed
+    among the improper ones."""
+    P = np.array([[1, 0, 6.926e-84, 0, 0, 0],
+                  [2.136e-275, 1, 3.136e-262, 0, 0, 0],
+                  [0, 0, 1, 6.056e-210, 6.396e-83, 0],
+                  [0, 0, 0, 1, 0, 0],
+                  [3.646e-293, 0, 0, 0, 1, 0],
+                  [0, 0, 0, 0, 0, 1]])
+    q = np.array([2.22, 1.416, 4.057, 2.848, 1.398, 3.046])
+    T = np.array([False, False, False, True, False, True])
+    problem = make_problem(sp.csr_matrix(P), q, np.full(6, 1 / 6), T).validate("fe")
+    f = torch.tensor([11.095, -1.794, -30.049, 1.765, -10.986, 5.473], dtype=torch.float64)
+    ev = evaluate_policy(problem, lmdp.tilted_log_pi(problem, f), "fe")
+    v = ev.v.numpy()
+    assert not np.isnan(v).any() and not math.isnan(ev.objective)
+    infinite = np.flatnonzero(np.isinf(v))
+    assert infinite.size and set(infinite) <= set(ev.improper.tolist())
+    assert ev.objective == math.inf
+    assert np.all(v[T] == q[T])
+
+
+def transient_pocket(q_pocket: float, q_closed: float):
+    """States 0, 1 cycle between themselves and leak 1e-6 per step into the absorbing state 2."""
+    P = np.array([[0.5, 0.5 - 1e-6, 1e-6],
+                  [0.5 - 1e-6, 0.5, 1e-6],
+                  [0.0, 0.0, 1.0]])
+    return make_problem(sp.csr_matrix(P), np.array([q_pocket, q_pocket, q_closed]), np.full(3, 1 / 3),
+                        np.zeros(3, bool))
+
+
+def test_average_cost_refuses_a_cheaper_transient_component():
+    """λz = Gz has no positive solution when staying among transient states is cheaper than the
+    closed class: the optimum lingers there and v is infinite on the closed class. Refused in
+    one line at validation (before: 'could not verify any answer')."""
+    with pytest.raises(ProblemError, match="cost rate"):
+        transient_pocket(0.1, 1.0).validate("ih")
+    with pytest.raises(ProblemError, match="cost rate"):   # a tie has no finite v either
+        transient_pocket(1.0, 1.0 - math.log1p(-1e-6)).validate("ih")
+    # the same chain with the closed class cheapest is a proper average-cost problem
+    problem = transient_pocket(1.0, 0.1).validate("ih")
+    sol = lmdp.solve(problem, "ih")
+    assert abs(sol.objective - 0.1) <= 1e-9
+    assert lmdp.bellman_residual(problem, sol.v, "ih", rho=sol.rho).abs().max() <= 1e-9
+
+
+def test_average_cost_solver_raises_not_crashes_when_no_eigenvector_start_settles():
+    """A lazy ring with 500-nat cost spikes: the z-space start found nothing settled to fit
+    its scaling to and crashed (torch max of an empty tensor); it now hands over to Newton,
+    and what cannot be verified is a NumericalError."""
+    P, q, mu0 = lazy_ring(11, 60, "spikes")
+    problem = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(60, bool)).validate("ih")
+    try:
+        sol = lmdp.solve(problem, "ih")
+    except NumericalError:
+        return
+    assert lmdp.bellman_residual(problem, sol.v, "ih", rho=sol.rho).abs().max() <= 1e-9 * max(1, sol.v.abs().max())
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e-3, 1.0, 60.0])
+def test_kl_per_state_has_relative_accuracy(scale):
+    """KL(Π(·|x) ‖ P0(·|x)) against 50-digit arithmetic, from tilts tiny (KL down to 1e-35, where
+    Σ π log(π/p0) kept no digit) to ones that put all mass on a 1e-80 edge."""
+    import mpmath
+    from nmdp_torch.exact.evaluation import kl_per_state
+    mpmath.mp.dps = 50
+    rng = np.random.default_rng(7)
+    n = 12
+    P = (rng.uniform(size=(n, n)) < 0.4) * 10.0 ** rng.uniform(-80, 0, (n, n)) + np.eye(n)
+    P /= P.sum(1, keepdims=True)
+    problem = make_problem(sp.csr_matrix(P), np.zeros(n), np.full(n, 1 / n), np.zeros(n, bool))
+    f = torch.as_tensor(rng.normal(0, scale, n))
+    log_pi = lmdp.tilted_log_pi(problem, f)
+    kl = kl_per_state(problem, log_pi).numpy()
+    row, col = problem.edge_row.numpy(), problem.indices.numpy()
+    for i in range(n):
+        e = np.flatnonzero(row == i)
+        p0 = [mpmath.mpf(P[i, col[k]]) for k in e]
+        p0 = [p / sum(p0) for p in p0]          # rows exactly stochastic, as the solvers take them
+        w = [mpmath.exp(mpmath.mpf(float(log_pi[k]))) for k in e]   # the policy as given
+        Z = sum(w)
+        exact = sum(wk / Z * mpmath.log(wk / Z / p) for wk, p in zip(w, p0))
+        # the old Σ π log(π/p0) was off by ~1e-17 absolute. What is left is the rows' own
+        # rounding (Σ p0 = 1 ± 1e-16, times the tilt): ~1e-25 absolute where the tilts are 1e-9
+        assert abs(kl[i] - float(exact)) <= 1e-9 * float(exact) + 1e-24, (i, kl[i], float(exact))
