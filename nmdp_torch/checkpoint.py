@@ -15,6 +15,7 @@ device), so a run trained on a GPU resumes or evaluates on a machine without one
 from __future__ import annotations
 
 import json
+import math
 import os
 import pickle
 import tempfile
@@ -90,7 +91,55 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict
         raise UserError(f"{path}: damaged checkpoint ({type(e).__name__}: {first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT or "config" not in ckpt:
         raise UserError(f"{foreign} (a PyTorch file without an nmdp_torch checkpoint's format {FORMAT})")
+    problem = _damage(ckpt)
+    if problem:
+        raise UserError(f"{path}: damaged checkpoint ({problem}; use an earlier checkpoint)")
     return ckpt
+
+
+GROUPS = ("problem", "formulation", "policy", "critic", "algo")
+
+
+def _damage(ckpt: dict[str, Any]) -> str | None:
+    """What is wrong with a loaded checkpoint's contents, in words, or None. A trainer only
+    ever writes non-negative counters, its resolved config with every group named, and a state
+    without NaN (a diverged run stops before it saves)."""
+    from omegaconf import DictConfig, OmegaConf
+    for key, kind in (("iteration", int), ("samples", int), ("wall_time_s", (int, float)),
+                      ("config", str), ("overrides", list), ("state", dict), ("torch_rng", torch.Tensor)):
+        if key not in ckpt:
+            return f"no {key!r} entry"
+        value = ckpt[key]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            return f"{key!r} is a {type(value).__name__}"
+        if kind in (int, (int, float)) and not (value >= 0 and math.isfinite(value)):
+            return f"{key!r} is {value}"
+    if not all(isinstance(o, str) for o in ckpt["overrides"]):
+        return "'overrides' holds something other than strings"
+    if ckpt["torch_rng"].dtype != torch.uint8:
+        return f"'torch_rng' has dtype {ckpt['torch_rng'].dtype}"
+    try:
+        cfg = OmegaConf.create(ckpt["config"])
+    except Exception as e:
+        return f"its config is not YAML: {type(e).__name__}"
+    if not isinstance(cfg, DictConfig):
+        return "its config is not a mapping"
+    missing = [g for g in GROUPS if not isinstance(cfg.get(g), DictConfig) or "name" not in cfg[g]]
+    if missing:
+        return f"its config names no {', '.join(missing)}"
+    bad = _first_nan(ckpt["state"], "state")
+    return f"NaN in {bad}" if bad else None
+
+
+def _first_nan(obj: Any, where: str) -> str | None:
+    if isinstance(obj, torch.Tensor):
+        return where if obj.is_floating_point() and bool(torch.isnan(obj).any()) else None
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    for k, v in items:
+        found = _first_nan(v, f"{where}/{k}")
+        if found:
+            return found
+    return None
 
 
 def write_json(path: str, obj: Any) -> None:

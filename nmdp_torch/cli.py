@@ -39,6 +39,15 @@ def user_errors(run_dir: str | None = None):
         # kept in the run's log: the run folder has a story to tell (and its last good checkpoint)
         say(f"error: {e}")
         sys.exit(1)
+    except (MemoryError, RuntimeError) as e:
+        # numpy's and torch's allocators: a problem, horizon or batch too large for this machine
+        text = str(e)
+        if not isinstance(e, MemoryError) and "allocate" not in text and "out of memory" not in text:
+            raise
+        first = (text.strip().splitlines() or [type(e).__name__])[0].strip()
+        say(f"error: out of memory ({first}): make the problem, horizon or number of rollouts smaller")
+        _remove_if_unused(run_dir)
+        sys.exit(1)
 
 
 def _remove_if_unused(run_dir: str | None) -> None:

@@ -228,6 +228,7 @@ def scalar_example(x0: float = 3.0, horizon: int = 10, lam: float = 0.1, noise_s
 
     Written with A = 1, B = 1 and the gain K_t = θ_t − 1, so the penalty is λ Σ_t K_t².
     """
+    _check_fits_in_memory(int(horizon), 1, 1)
     one = torch.ones(1, 1, dtype=DTYPE)
     terms = [StateTerm(times=(horizon,), weight=1.0, p0=1.0),               # the constant 1
              StateTerm(times=(horizon,), weight=-1.0, p0=1.0, W=one.clone())]  # − exp(−x²/2)
@@ -257,6 +258,7 @@ def ring_network(n: int = 10, horizon: int = 50, self_coupling: float = 1.0,
         raise ConfigError(f"problem.actuated_every must be >= 1, got {actuated_every}")
     if mask_radius is not None and mask_radius < 0:
         raise ConfigError(f"problem.mask_radius must be >= 0 or null, got {mask_radius}")
+    _check_fits_in_memory(int(horizon), n, -(-n // actuated_every))
     idx = torch.arange(n)
     A = torch.zeros(n, n, dtype=DTYPE)
     A[idx, idx] = self_coupling
@@ -327,6 +329,7 @@ def load_lds_file(path: str) -> LDSProblem:
     T = int(T_arr.reshape(()))
     A, B, Sigma, m0, S0 = real("A", 2), real("B", 2), real("Sigma", 2), real("m0", 1), real("S0", 2)
     n = A.shape[0]
+    _check_fits_in_memory(T, n, B.shape[1] if B.ndim == 2 else 1)
     _shape("A", A, (n, n))
     _shape("B", B, (n, None))
     mask = None
@@ -351,6 +354,20 @@ def load_lds_file(path: str) -> LDSProblem:
     name = os.path.splitext(base)[0]
     return LDSProblem(A=A, B=B, Sigma=Sigma, m0=m0, S0=S0, horizon=T, terms=terms, R=R,
                       mask=mask, name=name).validate()
+
+
+def _check_fits_in_memory(T: int, n: int, p: int) -> None:
+    """Refuse a horizon whose per-step gains and moments could never fit, before building them
+    (T = 10⁹ took the machine's memory building its step list): the gains K_t (p×n), their
+    gradient and L-BFGS history, and the propagated means and covariances (n×n) are all per step."""
+    need = 8 * T * (24 * p * n + 3 * n * n)          # bytes: ~20 p×n and ~3 n×n float64 per step
+    try:
+        avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):    # not on Linux: no bound to compare with
+        return
+    if need > avail:
+        raise ProblemError("horizon", f"{T} steps need about {need / 2**30:.3g} GiB for their per-step gains and "
+                                f"moments ({n} states, {p} inputs); {avail / 2**30:.3g} GiB are free")
 
 
 def save_lds_file(path: str, **arrays) -> None:

@@ -41,13 +41,18 @@ def load_lmdp_file(path: str, cost_type: str = "lmdp") -> TabularProblem:
     if terminal.dtype != bool and not (np.issubdtype(terminal.dtype, np.integer)
                                        and np.isin(terminal, (0, 1)).all()):
         raise ProblemError("terminal", f"must be boolean, got dtype {terminal.dtype}")
-    for key in ("q", "mu0", "P0_data"):
-        if not np.issubdtype(np.asarray(arrays[key]).dtype, np.number):
-            raise ProblemError(key, "must be numeric")
+    for key in ("q", "mu0", "P0_data", "features"):
+        if key in arrays and not _real(np.asarray(arrays[key]).dtype):
+            raise ProblemError(key, f"must hold real numbers, got dtype {np.asarray(arrays[key]).dtype}")
     P = sp.csr_matrix((values.astype(np.float64), indices, indptr), shape=(n, n))
     features = arrays.get("features")
     return make_problem(P, q, arrays["mu0"], terminal.astype(bool), cost_type=cost_type,
                         features=features, name=os.path.splitext(os.path.basename(path))[0])
+
+
+def _real(dtype: np.dtype) -> bool:
+    """Integers or floats: not complex (whose imaginary part a cast would drop), bool or text."""
+    return bool(np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating))
 
 
 def save_lmdp_file(path: str, problem: TabularProblem) -> None:

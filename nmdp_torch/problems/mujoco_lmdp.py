@@ -45,7 +45,8 @@ import torch
 
 from ..errors import ConfigError
 from .input_affine import InputAffineStep, input_affine_reason
-from .mujoco_nmdp import MuJoCoNMDP, _opt_list, _per_actuator, check_user_function, load_function, load_mjcf
+from .mujoco_nmdp import (MuJoCoNMDP, _opt_list, _per_actuator, check_user_function, guard_user_function,
+                          load_function, load_mjcf)
 from .pendulum import wrap_angle
 from .pendulum_lmdp import SCHEMES, gauss_hermite, noise_cells, normal_in_cells
 from .successors import Successors
@@ -100,7 +101,9 @@ class MuJoCoLMDP:
         self.n = self.nq + self.nv
         self.dt = self.sim.dt
         self.vel_scale = float(vel_scale)
-        self.q_fn, self.terminal_fn, self.terminal_cost_fn = q, terminal, terminal_cost
+        self.q_fn = guard_user_function(q, "problem.q")
+        self.terminal_fn = guard_user_function(terminal, "problem.terminal", boolean=True)
+        self.terminal_cost_fn = guard_user_function(terminal_cost, "problem.terminal_cost")
         self.start = torch.cat([self.sim.init_qpos, self.sim.init_qvel])
         # wrapped into (−π, π]: the 2π-periodic hinge angles (a limit, spring or servo is not periodic)
         self.hinge = torch.cat([self.sim.periodic, torch.zeros(self.nv, dtype=torch.bool)])

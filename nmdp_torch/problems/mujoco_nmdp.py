@@ -96,7 +96,9 @@ def load_mjcf(model: str) -> mujoco.MjModel:
     try:
         return mujoco.MjModel.from_xml_path(path)
     except Exception as e:  # MuJoCo's parser: ValueError with a multi-line message
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        # MuJoCo's parse errors say where on their second line ("XML parse error 6:" / "... Line number=3")
+        lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+        first = " ".join(lines[:2]) if lines else type(e).__name__
         raise UserError(f"problem.model: MuJoCo cannot load {path}: {first}") from None
 
 
@@ -220,6 +222,8 @@ def check_user_function(what: str, fn: Callable, args: tuple, boolean: bool = Fa
     versions = [a._version for a in args]
     try:
         out = fn(*args)
+    except UserError:
+        raise
     except Exception as e:
         raise UserError(f"{what}: calling it on ({', '.join(names)}) of shape (2, 3, ·) failed: "
                         f"{type(e).__name__}: {e}".splitlines()[0]) from None
@@ -233,9 +237,44 @@ def check_user_function(what: str, fn: Callable, args: tuple, boolean: bool = Fa
                         f"shape (2, 3, ·), got {shape}")
     if boolean and out.dtype is not torch.bool:
         raise UserError(f"{what}: must return a bool tensor, got {out.dtype}")
+    if not boolean and (out.is_complex() or out.dtype is torch.bool):
+        raise UserError(f"{what}: must return real numbers, got {out.dtype}")
     if not boolean and not torch.isfinite(out.to(D)).all():
         raise UserError(f"{what}: returned non-finite values at the start state")
     return out
+
+
+def guard_user_function(fn: Optional[Callable], what: str, boolean: bool = False) -> Optional[Callable]:
+    """``fn`` wrapped so that what it does wrong mid-run is one line, not a traceback: an
+    exception it raises, an output that is not a tensor of its inputs' batch shape, a complex
+    (or, for ``boolean``, non-bool) dtype. Integer outputs become float64; autograd passes
+    through (trajectory optimisation differentiates the cost)."""
+    if fn is None:
+        return None
+
+    def guarded(*args):
+        try:
+            out = fn(*args)
+        except UserError:
+            raise
+        except Exception as e:
+            shape = tuple(args[0].shape[:-1])
+            raise UserError(f"{what} failed during the run on a batch of shape {shape}: "
+                            f"{type(e).__name__}: {e}".splitlines()[0]) from None
+        batch = tuple(args[0].shape[:-1])
+        if not isinstance(out, torch.Tensor) or tuple(out.shape) != batch:
+            got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise UserError(f"{what}: must return a tensor of its inputs' batch shape {batch}, got {got}")
+        if boolean:
+            if out.dtype is not torch.bool:
+                raise UserError(f"{what}: must return a bool tensor, got {out.dtype}")
+            return out
+        if out.is_complex() or out.dtype is torch.bool:
+            raise UserError(f"{what}: must return real numbers, got {out.dtype}")
+        return out if out.dtype is D else out.to(D)
+
+    guarded.__wrapped__ = fn
+    return guarded
 
 
 # ---------------------------------------------------------------------- trajectories
@@ -330,7 +369,8 @@ class MuJoCoNMDP:
             self.u_max = None
         self.init_qpos = self._init(init_qpos, model.qpos0, self.nq, "problem.init_qpos")
         self.init_qvel = self._init(init_qvel, np.zeros(self.nv), self.nv, "problem.init_qvel")
-        self.cost_fn, self.terminal_fn = cost, terminal_cost
+        self.cost_fn = guard_user_function(cost, "problem.cost")
+        self.terminal_fn = guard_user_function(terminal_cost, "problem.terminal_cost")
         self.hinge = self._hinge_mask()
         self.periodic = self._periodic_mask()          # the angles an LMDP may wrap into (−π, π]
         # the simulator
@@ -404,9 +444,23 @@ class MuJoCoNMDP:
             mujoco.mj_forward(self.model, d)
             B[:, a] = d.qfrc_actuator - bias
         if np.linalg.matrix_rank(B) < self.m:
-            raise UserError("problem.model: two actuators drive the same direction: the noise cannot be "
-                            "recovered from the states")
+            raise UserError(f"problem.model: {self._rank_deficiency(B)}: the noise cannot be recovered from "
+                            "the states (each actuator must move the joints in its own direction)")
         return torch.tensor(B, dtype=D)
+
+    def _rank_deficiency(self, B: np.ndarray) -> str:
+        """Which actuators make B (nv, m) rank-deficient, in words."""
+        name = lambda a: _name(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)   # noqa: E731
+        scale = max(float(np.abs(B).max()), 1e-300)
+        for a in range(self.m):
+            if np.abs(B[:, a]).max() <= 1e-12 * scale:
+                return f"actuator {name(a)} exerts no force at qpos0 (zero gear or moment arm)"
+        for a in range(1, self.m):
+            if np.linalg.matrix_rank(B[:, :a + 1]) <= a:
+                others = [name(b) for b in range(a)
+                          if np.linalg.matrix_rank(B[:, [b, a]]) < 2] or [name(b) for b in range(a)]
+                return f"actuator {name(a)} drives the same direction as {', '.join(others)}"
+        return "the actuators' directions are linearly dependent"   # pragma: no cover (rank says so)
 
     def _check_cost(self) -> None:
         """Call the cost on a (2, 3) batch of start states; one line if it fails or misbehaves."""

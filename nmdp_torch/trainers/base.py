@@ -36,7 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .. import distributed
 from ..checkpoint import save_checkpoint, write_json
-from ..errors import ConfigError, DeviceUnavailableError, NonFiniteError
+from ..errors import ConfigError, DeviceUnavailableError, NonFiniteError, UserError
 from ..logger import RunLogger, say
 
 
@@ -147,7 +147,15 @@ class Trainer:
         })
 
     def restore(self, ckpt: dict[str, Any]) -> None:
-        self.load_state_dict(ckpt["state"])
+        try:
+            self.load_state_dict(ckpt["state"])
+        except (KeyError, RuntimeError, ValueError, TypeError, IndexError, AttributeError) as e:
+            # a state written by another trainer or config, or edited: say so in one line
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0].strip()
+            if isinstance(e, RuntimeError) and "size mismatch" in str(e):
+                first = next(ln.strip() for ln in str(e).splitlines() if "size mismatch" in ln)
+            raise UserError(f"the checkpoint's state does not fit the trainer built from its own config "
+                            f"({type(e).__name__}: {first}); it is damaged or was edited") from None
         self.iteration = int(ckpt["iteration"])
         self.samples = int(ckpt["samples"])
         self.wall_time_s = float(ckpt["wall_time_s"])

@@ -1,0 +1,190 @@
+"""Inputs the examples never use, each refused in one line with nothing lost: checkpoints
+whose contents (not just their archive) are damaged, MJCF models whose actuators cannot carry
+independent noise, user functions that misbehave only in the middle of a run, problem files
+with complex or text arrays, horizons that cannot fit in memory, and allocations that fail."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import run_cli
+from nmdp_torch.checkpoint import load_checkpoint
+from nmdp_torch.errors import ProblemError, UserError
+
+ARM = """<mujoco><option timestep="0.01"/>
+<worldbody><body><joint name="h" type="hinge" axis="0 1 0" damping="0.1"/>
+<geom type="capsule" fromto="0 0 0 0 0 -0.5" size="0.05" mass="1"/>
+<body pos="0 0 -0.5"><joint name="h2" type="hinge" axis="0 1 0"/>
+<geom type="capsule" fromto="0 0 0 0 0 -0.5" size="0.05" mass="1"/></body></body></worldbody>
+<actuator>{actuators}</actuator></mujoco>"""
+
+
+def one_line(r, status=2):
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip() and not ln.startswith("run dir")]
+    assert r.returncode == status, r.stderr
+    assert "Traceback" not in r.stderr and len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    return lines[0]
+
+
+# ---------------------------------------------------------------------- checkpoints
+@pytest.fixture(scope="module")
+def good_checkpoint(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt")
+    r = run_cli("train.py", "algo.iterations=2", "problem.height=4", "problem.width=4", "hydra.run.dir=a", cwd=str(d))
+    assert r.returncode == 0, r.stderr
+    return d / "a" / "checkpoint.pt"
+
+
+def _damaged(ckpt: dict, how: str) -> dict:
+    c = copy.deepcopy(ckpt)
+    if how == "no state":
+        del c["state"]
+    elif how == "negative iteration":
+        c["iteration"] = -5
+    elif how == "config not a mapping":
+        c["config"] = "garbage"
+    elif how == "config without groups":
+        c["config"] = "seed: 0\n"
+    elif how == "NaN parameters":
+        c["state"]["policy"]["tilt.f"] = torch.full_like(c["state"]["policy"]["tilt.f"], float("nan"))
+    elif how == "overrides not strings":
+        c["overrides"] = [1, 2]
+    return c
+
+
+@pytest.mark.parametrize("how, message", [
+    ("no state", "no 'state' entry"), ("negative iteration", "'iteration' is -5"),
+    ("config not a mapping", "config names no problem"), ("config without groups", "config names no problem"),
+    ("NaN parameters", "NaN in state/policy/tilt.f"), ("overrides not strings", "'overrides' holds"),
+])
+def test_a_checkpoint_with_damaged_contents_is_refused_in_one_line(good_checkpoint, tmp_path, how, message):
+    ckpt = torch.load(good_checkpoint, weights_only=True)
+    path = tmp_path / "bad.pt"
+    torch.save(_damaged(ckpt, how), path)
+    with pytest.raises(UserError, match="damaged checkpoint") as e:
+        load_checkpoint(str(path))
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_state_that_does_not_fit_its_config_is_one_line_for_evaluate_and_resume(good_checkpoint, tmp_path):
+    ckpt = torch.load(good_checkpoint, weights_only=True)
+    wrong = copy.deepcopy(ckpt)
+    f = wrong["state"]["policy"]["tilt.f"]
+    wrong["state"]["policy"]["tilt.f"] = torch.zeros(f.numel() + 3, dtype=f.dtype)
+    torch.save(wrong, tmp_path / "shape.pt")
+    line = one_line(run_cli("evaluate.py", f"checkpoint={tmp_path / 'shape.pt'}", cwd=str(tmp_path)))
+    assert "does not fit the trainer built from its own config" in line and "size mismatch for tilt.f" in line
+    line = one_line(run_cli("train.py", f"resume={tmp_path / 'shape.pt'}", "algo.iterations=4", cwd=str(tmp_path)))
+    assert "size mismatch" in line
+    # the good one still resumes
+    r = run_cli("train.py", f"resume={good_checkpoint}", "algo.iterations=3", "hydra.run.dir=b", cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+
+
+# ---------------------------------------------------------------------- MuJoCo models
+@pytest.mark.parametrize("actuators, message", [
+    ('<motor joint="h" ctrlrange="-2 2"/><motor joint="h" gear="2" ctrlrange="-2 2"/>',
+     "actuator #1 drives the same direction as #0"),
+    ('<motor joint="h" gear="0" ctrlrange="-2 2"/>', "actuator #0 exerts no force at qpos0"),
+])
+def test_actuators_that_cannot_carry_independent_noise_are_named(tmp_path, actuators, message):
+    from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP, load_mjcf
+    path = tmp_path / "arm.xml"
+    path.write_text(ARM.format(actuators=actuators))
+    with pytest.raises(UserError, match=message):
+        MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=5, sigma=0.5)
+
+
+def test_an_mjcf_parse_error_says_where(tmp_path):
+    from nmdp_torch.problems.mujoco_nmdp import load_mjcf
+    path = tmp_path / "cut.xml"
+    path.write_text(ARM.format(actuators='<motor joint="h"/>')[:200])
+    with pytest.raises(UserError, match="Line number=") as e:
+        load_mjcf(str(path))
+    assert "\n" not in str(e.value)
+
+
+# ---------------------------------------------------------------------- user functions
+def test_a_user_function_misbehaving_mid_run_is_one_line():
+    from nmdp_torch.problems.mujoco_nmdp import guard_user_function
+    q, v, u = (torch.zeros(4, 7, k, dtype=torch.float64) for k in (2, 2, 1))
+
+    def raises(q, v, u):
+        raise RuntimeError("boom\nsecond line")
+    with pytest.raises(UserError, match=r"problem.cost failed during the run on a batch of shape \(4, 7\): "
+                                        r"RuntimeError: boom$"):
+        guard_user_function(raises, "problem.cost")(q, v, u)
+    with pytest.raises(UserError, match=r"batch shape \(4, 7\), got \(4, 7, 1\)"):
+        guard_user_function(lambda q, v, u: q[..., :1], "problem.cost")(q, v, u)
+    with pytest.raises(UserError, match="real numbers, got torch.complex128"):
+        guard_user_function(lambda q, v, u: q.sum(-1).to(torch.complex128), "problem.cost")(q, v, u)
+    with pytest.raises(UserError, match="bool tensor, got torch.float64"):
+        guard_user_function(lambda q, v: q.sum(-1), "problem.terminal", boolean=True)(q, v)
+    out = guard_user_function(lambda q, v, u: q.sum(-1).long(), "problem.cost")(q, v, u)
+    assert out.dtype is torch.float64
+    w = torch.ones(2, dtype=torch.float64, requires_grad=True)    # trajectory optimisation differentiates
+    guard_user_function(lambda q, v, u: (q * w).sum(-1), "problem.cost")(q, v, u).sum().backward()
+    assert w.grad is not None
+
+
+def test_a_cost_that_raises_mid_run_stops_train_py_in_one_line(tmp_path):
+    (tmp_path / "costs.py").write_text(
+        "import torch\n"
+        "def c(qpos, qvel, ctrl):\n"
+        "    if qpos.shape[0] > 2:\n"
+        "        raise ValueError('not on a batch of rollouts')\n"
+        "    return (qpos ** 2).sum(-1)\n")
+    r = run_cli("train.py", "problem=mujoco", "problem.model=pendulum", "problem.cost=costs.py:c",
+                "problem.horizon=10", "algo.iterations=2", "algo.num_rollouts=8", cwd=str(tmp_path))
+    line = one_line(r)
+    assert "problem.cost failed during the run" in line and "ValueError: not on a batch of rollouts" in line
+
+
+# ---------------------------------------------------------------------- problem files
+def _lmdp_arrays():
+    n = 4
+    return dict(P0_indptr=np.array([0, 2, 4, 6, 7]), P0_indices=np.array([0, 1, 1, 2, 2, 3, 3]),
+                P0_data=np.array([.5, .5, .5, .5, .5, .5, 1.]), q=np.ones(n), mu0=np.full(n, .25),
+                terminal=np.array([False, False, False, True]))
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("q", np.ones(4) + 1j, "q: must hold real numbers, got dtype complex128"),
+    ("features", np.array([["a"]] * 4), "features: must hold real numbers, got dtype <U1"),
+    ("mu0", np.ones(4, bool), "mu0: must hold real numbers, got dtype bool"),
+])
+def test_lmdp_files_with_complex_or_text_arrays_are_refused(tmp_path, key, value, message):
+    from nmdp_torch.problems.lmdp_file import load_lmdp_file
+    arrays = _lmdp_arrays()
+    load_lmdp_file(_save(tmp_path / "ok.npz", arrays)).validate("fe")
+    arrays[key] = value
+    with pytest.raises(ProblemError, match=message):
+        load_lmdp_file(_save(tmp_path / "bad.npz", arrays))
+
+
+def _save(path, arrays):
+    np.savez(path, **arrays)
+    return str(path)
+
+
+def test_an_lds_horizon_that_cannot_fit_in_memory_is_refused_before_building_it(tmp_path):
+    from nmdp_torch.problems.lds import load_lds_file, scalar_example
+    n, p = 3, 2
+    arrays = dict(A=np.eye(n) * 0.9, B=np.ones((n, p)), Sigma=np.eye(p), m0=np.ones(n), S0=np.eye(n),
+                  T=np.array(10 ** 12), Q=np.eye(n), R=np.eye(p), QT=np.eye(n))
+    with pytest.raises(ProblemError, match="GiB are free"):
+        load_lds_file(_save(tmp_path / "long.npz", arrays))
+    with pytest.raises(ProblemError, match="GiB are free"):
+        scalar_example(horizon=10 ** 12)
+
+
+def test_an_allocation_that_fails_is_one_line_not_a_traceback(tmp_path):
+    # 10⁶ × 10⁶ cells: numpy refuses the allocation outright (7 TB) on any machine
+    r = run_cli("train.py", "problem.height=1000000", "problem.width=1000000", "algo.iterations=1", cwd=str(tmp_path))
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert lines[-1].startswith("error: out of memory") and "smaller" in lines[-1]
