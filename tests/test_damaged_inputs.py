@@ -90,12 +90,24 @@ def test_a_state_that_does_not_fit_its_config_is_one_line_for_evaluate_and_resum
     ('<motor joint="h" ctrlrange="-2 2"/><motor joint="h" gear="2" ctrlrange="-2 2"/>',
      "actuator #1 drives the same direction as #0"),
     ('<motor joint="h" gear="0" ctrlrange="-2 2"/>', "actuator #0 exerts no force at qpos0"),
+    # a clamped force loses the noise: the state no longer tells how large the input was
+    ('<motor joint="h" ctrlrange="-2 2" forcelimited="true" forcerange="-1 1"/>',
+     r"actuator #0 clamps its force to forcerange \[-1, 1\]"),
 ])
 def test_actuators_that_cannot_carry_independent_noise_are_named(tmp_path, actuators, message):
     from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP, load_mjcf
     path = tmp_path / "arm.xml"
     path.write_text(ARM.format(actuators=actuators))
     with pytest.raises(UserError, match=message):
+        MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=5, sigma=0.5)
+
+
+def test_a_joint_that_clamps_actuator_force_is_refused(tmp_path):
+    from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP, load_mjcf
+    path = tmp_path / "arm.xml"
+    path.write_text(ARM.format(actuators='<motor joint="h" ctrlrange="-2 2"/>').replace(
+        'name="h" type="hinge"', 'name="h" type="hinge" actuatorfrclimited="true" actuatorfrcrange="-1 1"'))
+    with pytest.raises(UserError, match="joint h clamps the actuator force"):
         MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=5, sigma=0.5)
 
 
@@ -188,3 +200,39 @@ def test_an_allocation_that_fails_is_one_line_not_a_traceback(tmp_path):
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     assert lines[-1].startswith("error: out of memory") and "smaller" in lines[-1]
+
+
+def test_ppo_minibatch_fits_any_horizon_by_default():
+    """frames_per_batch = num_envs × horizon: 100 × 15 = 1500 is no multiple of a fixed 1000
+    (refused before); the default is now the largest divisor up to 1000."""
+    from omegaconf import OmegaConf
+    from nmdp_torch.trainers.ppo import minibatch_size
+    assert minibatch_size(OmegaConf.create({"minibatch": None}), 15000) == 1000   # the old default where it fit
+    assert minibatch_size(OmegaConf.create({"minibatch": None}), 1500) == 750
+    assert minibatch_size(OmegaConf.create({"minibatch": None}), 7 * 11) == 77
+    assert minibatch_size(OmegaConf.create({"minibatch": 300}), 1500) == 300
+
+
+def test_first_exit_rollouts_that_never_exit_are_warned_about(tmp_path):
+    """A ring whose states stay put 10³–10⁶ steps: rollouts of 200 steps almost never exit, the
+    critic fits truncated returns and training gets worse; the run says so, once. The default
+    grid, whose passive rollouts also start mostly unexited, is not warned about."""
+    import scipy.sparse as sp
+    from nmdp_torch.problems.lmdp_file import save_lmdp_file
+    from nmdp_torch.problems.tabular import make_problem
+    rng = np.random.default_rng(3)
+    n = 15
+    P = np.eye(n) + np.roll(np.eye(n), 1, 1) * 10.0 ** rng.uniform(-6, -3, n)[:, None] \
+        + np.roll(np.eye(n), -1, 1) * 10.0 ** rng.uniform(-6, -3, n)[:, None]
+    T = np.zeros(n, bool)
+    T[7] = True
+    P[T] = np.eye(n)[T]
+    P /= P.sum(1, keepdims=True)
+    save_lmdp_file(str(tmp_path / "lazy.npz"), make_problem(sp.csr_matrix(P), rng.uniform(50, 300, n),
+                                                             np.full(n, 1 / n), T))
+    r = run_cli("train.py", "problem=lmdp_file", f"problem.path={tmp_path / 'lazy.npz'}", "formulation=fe",
+                "algo.iterations=12", "hydra.run.dir=lazy", cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count("warning: for 10 iterations at most half of the rollouts reached a terminal") == 1
+    r = run_cli("train.py", "algo.iterations=25", "hydra.run.dir=grid", cwd=str(tmp_path))
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr

@@ -160,7 +160,8 @@ class PPOConfig:
     frames_per_batch: Optional[int] = None  # env steps per PPO iteration (whole episodes; None:
                                    # num_envs × problem.horizon, one episode per environment)
     epochs: int = 10
-    minibatch: int = 1000
+    minibatch: Optional[int] = None  # samples per PPO minibatch (None: the largest divisor of
+                                   # frames_per_batch up to 1000, so any horizon works)
     lr: float = 1e-2                # Adam, actor (RBF weights) and critic; 3e-4 barely moves the RBF
     clip: float = 0.2
     gamma: float = 1.0             # finite horizon: the undiscounted sum is the objective

@@ -130,6 +130,18 @@ def check_model(model: mujoco.MjModel) -> None:
                             f"trajectory does not show): not supported")
         if model.actuator_plugin[a] >= 0:
             raise UserError(f"problem.model: actuator {name} is a plugin: not supported")
+        if model.actuator_forcelimited[a]:
+            lo, hi = model.actuator_forcerange[a]
+            raise UserError(f"problem.model: actuator {name} clamps its force to forcerange [{lo:g}, {hi:g}]: "
+                            f"a clamped input leaves no trace of the noise in the next state, so the noise "
+                            f"cannot be recovered (remove forcelimited/forcerange; problem.actuator=tanh "
+                            f"saturates smoothly instead)")
+    limited = getattr(model, "jnt_actfrclimited", None)
+    if limited is not None and limited.any():
+        j = int(np.flatnonzero(limited)[0])
+        raise UserError(f"problem.model: joint {_name(model, mujoco.mjtObj.mjOBJ_JOINT, j)} clamps the actuator "
+                        f"force on it (actuatorfrcrange): a clamped input leaves no trace of the noise in the "
+                        f"next state, so the noise cannot be recovered (remove actuatorfrclimited)")
     if model.na or model.nplugin:
         raise UserError("problem.model: activation or plugin states are not supported")
     if model.opt.noslip_iterations > 0:
@@ -219,6 +231,7 @@ def check_user_function(what: str, fn: Callable, args: tuple, boolean: bool = Fa
     :class:`UserError` if it fails, returns another shape, non-finite values, or (``boolean``)
     not a bool tensor; else its output."""
     names = ("qpos", "qvel", "ctrl")[:len(args)]
+    fn = getattr(fn, "__wrapped__", fn)        # the user's own function, not its mid-run guard
     versions = [a._version for a in args]
     try:
         out = fn(*args)

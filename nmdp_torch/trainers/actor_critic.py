@@ -35,6 +35,7 @@ from ..exact.evaluation import EvaluationCache, NumericalError, escape_probabili
 from ..gradients.infinite_horizon import (exact_visitation, sampled_visitation, tabular_gradient,
                                          theorem8_w)
 from ..gradients.natural import natural_direction
+from ..logger import say
 from ..policies import build_tabular_policy
 from ..problems import TABULAR, build_tabular_problem
 from ..problems.successors import Successors
@@ -130,6 +131,21 @@ class ActorCriticTrainer(Trainer):
         self.last_step_kl = step.info["step_kl"] = self.step_kl(step, before)
         return {**scalars, **step.info}
 
+    def _warn_if_truncated(self, exit_fraction: float) -> None:
+        """Say once when most first-exit rollouts are cut at algo.horizon: the critic then fits
+        truncated returns, biased low by the unseen rest of the path, and the sampled gradient can
+        point uphill (measured: a ring whose states stay put 10³–10⁶ steps went from J = 1.2e9 to
+        3.2e11 with 0 of 64 rollouts exiting)."""
+        # only when it persists: early rollouts of the passive policy are often cut short (the
+        # default grid's exit 20 % within 200 steps at first) and training fixes that itself
+        self._truncated_run = getattr(self, "_truncated_run", 0) + 1 if exit_fraction < 0.5 else 0
+        if self._truncated_run == 10 and not getattr(self, "_warned_truncated", False) and self.rank == 0:
+            self._warned_truncated = True
+            say(f"warning: for 10 iterations at most half of the rollouts reached a terminal state within "
+                f"algo.horizon={int(self.cfg.algo.horizon)} steps ({exit_fraction:.0%} in the last): the critic "
+                f"sees truncated returns; "
+                f"raise algo.horizon (or use critic=exact to check)")
+
     def step_kl(self, step: GradientStep, before: torch.Tensor) -> float:
         """How far the policy just moved: the μ-averaged KL(Π_old ‖ Π_new) over visited states."""
         return mean_step_kl(self.policy, step.succ, step.mu, before)
@@ -154,6 +170,7 @@ class ActorCriticTrainer(Trainer):
             v = self.value_table()
             if self.formulation.first_exit:
                 info["exit_fraction"] = float(traj.exited.double().mean())
+                self._warn_if_truncated(info["exit_fraction"])
         succ = self.problem.successors(visitation.states)
         grads = tabular_gradient(self.estimator, self.policy, self.problem, visitation, v,
                                  self.formulation, None, self.params, succ=succ)

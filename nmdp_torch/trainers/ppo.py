@@ -45,6 +45,15 @@ def frames_per_batch(algo_cfg, horizon: int) -> int:
     f = algo_cfg.get("frames_per_batch")
     return int(algo_cfg.num_envs) * int(horizon) if f is None else int(f)
 
+def minibatch_size(algo_cfg, frames: int, largest: int = 1000) -> int:
+    """``algo.minibatch``, or the largest divisor of ``frames`` up to ``largest`` (1000 where it
+    divides, as before; a 15-step horizon with 100 environments gets 750, not a refusal)."""
+    m = algo_cfg.get("minibatch")
+    if m is not None:
+        return int(m)
+    return max(d for d in range(1, min(largest, frames) + 1) if frames % d == 0)
+
+
 class GaussianHead(nn.Module):
     """(state, time) -> (loc, scale) of PPO's pre-tanh Gaussian: loc = raw_θ(x, t)/h, h the
     half-width of each actuator's command box."""
@@ -105,9 +114,10 @@ class PPOTrainer(Trainer):
         if self.frames_per_batch % (a.num_envs * T) != 0:
             raise ConfigError(f"algo.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
                               f"num_envs × horizon ({a.num_envs} × {T}): whole episodes per batch")
-        if self.frames_per_batch % a.minibatch != 0:
+        self.minibatch = minibatch_size(a, self.frames_per_batch)
+        if self.frames_per_batch % self.minibatch != 0:
             raise ConfigError(f"algo.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
-                              f"algo.minibatch ({a.minibatch})")
+                              f"algo.minibatch ({self.minibatch})")
         self.policy = build_state_policy(cfg.policy, self.problem, generator(cfg.seed, "init"))
         p = self.problem
         if not (torch.isfinite(p.ctrl_low).all() and torch.isfinite(p.ctrl_high).all()):
@@ -166,7 +176,7 @@ class PPOTrainer(Trainer):
         gen = generator(self.cfg.seed, "critic", self.rank, iteration)
         norms = []
         for _ in range(int(a.epochs)):
-            for idx in torch.randperm(flat.numel(), generator=gen, device="cpu").split(int(a.minibatch)):
+            for idx in torch.randperm(flat.numel(), generator=gen, device="cpu").split(self.minibatch):
                 losses = self.loss(flat[idx.to(flat.device)])      # drawn on the CPU generator
                 total = losses["loss_objective"] + losses["loss_critic"]
                 if "loss_entropy" in losses.keys():
