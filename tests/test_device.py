@@ -225,7 +225,9 @@ def _claiming_cuda(path: str, payload: dict, monkeypatch) -> None:
 @pytest.mark.skipif(CUDA, reason="checks the machine without a GPU")
 def test_a_checkpoint_from_a_gpu_loads_on_the_cpu_through_map_location(tmp_path, monkeypatch):
     path = str(tmp_path / "gpu.pt")
-    _claiming_cuda(path, {"config": "x: 1", "state": {"theta": torch.arange(4.0)}}, monkeypatch)
+    config = "".join(f"{g}:\n  name: x\n" for g in ("problem", "formulation", "policy", "critic", "algo"))
+    _claiming_cuda(path, {"config": config, "state": {"theta": torch.arange(4.0)}, "iteration": 0, "samples": 0,
+                          "wall_time_s": 0.0, "overrides": [], "torch_rng": torch.get_rng_state()}, monkeypatch)
     with pytest.raises(RuntimeError, match="CUDA"):                # what map_location is for
         torch.load(path, weights_only=True)
     ckpt = load_checkpoint(path)                                   # map_location="cpu"
