@@ -195,7 +195,8 @@ class CandidateActorCriticConfig:
     candidate successors per state (MATH.md §7)."""
     name: str = "candidate_actor_critic"
     candidate_scheme: CandidateScheme = CandidateScheme.gauss_hermite
-    candidates: int = 16           # M candidate successors per visited state
+    candidates: Optional[int] = None  # M candidate successors per visited state; null: by the number
+                                   # of actuators m (gauss_hermite k^m, k = 16, 4, 3, 2, ...; random 64)
     optimizer: Optimizer = Optimizer.natural   # natural (CG + KL trust region) or adam
     lr: float = 1.0                # natural: first trial step (fraction of F⁻¹g); adam: learning rate
     max_kl: Optional[float] = 0.02  # trust region: mean KL(Π_old‖Π_new) per visited state ...
@@ -211,9 +212,12 @@ class CandidateActorCriticConfig:
     horizon: int = 300             # steps per rollout (FE stops at exit)
     burn_in: int = 100             # IH: steps before visits count as stationary
     eval_rollouts: int = 512       # final Monte Carlo evaluation of J (metrics.json)
-    eval_scheme: EvalScheme = EvalScheme.cells  # ... how next states are drawn from Π_θ
-    eval_candidates: int = 128     # ... noise cells (cells) or P0 draws (random) per step
-    eval_kl_nodes: int = 32        # ... random only: KL(Π‖P0) per step by this many Gauss–Hermite nodes
+    eval_scheme: Optional[EvalScheme] = None  # ... how next states are drawn from Π_θ; null: cells
+                                   # for m ≤ 2 actuators, random beyond (where cells are refused)
+    eval_candidates: Optional[int] = None  # ... noise cells (cells) or P0 draws (random) per step;
+                                   # null: cells 128 (m = 1) or 256 = 16² (m = 2), random 128
+    eval_kl_nodes: Optional[int] = None  # ... random only: KL(Π‖P0) per step by this many (k^m)
+                                   # Gauss–Hermite nodes; null: 32 (m = 1), 36, 27, then 2^m
     eval_burn_in: int = 200        # ... IH: steps discarded before averaging
     network_dtype: NetworkDtype = NetworkDtype.float64  # f_θ's and the TD critic's networks
     critic_warm_epochs: Optional[int] = None  # critic=td: passes on every fit after the first (a warm

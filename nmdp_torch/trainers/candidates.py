@@ -46,6 +46,29 @@ from .actor_critic import mean_step_kl, trust_region_step
 from .base import Trainer
 
 
+def resolve_candidate_defaults(a, m: int) -> None:
+    """Fill the candidate counts and the evaluation scheme left null by the number of actuators
+    m, in the config itself (so the saved config says what ran): a tensor-product scheme needs
+    M = k^m, and cells are exact only up to m = 2. For m = 1 these are the fixed defaults the
+    pendulum results were measured with (16 Gauss–Hermite nodes, 128 cells)."""
+    if a.get("candidates") is None:
+        scheme = value(a.candidate_scheme)
+        if scheme == "random":
+            a.candidates = 64
+        else:
+            k = {1: 16, 2: 4, 3: 3}.get(m, 2)
+            if k ** m > 4096:
+                raise ConfigError(f"{m} actuators: a {scheme} tensor product of {k}^{m} = {k ** m} candidates is "
+                                  f"too many; use algo.candidate_scheme=random (any m)")
+            a.candidates = k ** m
+    if a.get("eval_scheme") is None:
+        a.eval_scheme = "cells" if m <= 2 else "random"
+    if a.get("eval_candidates") is None:
+        a.eval_candidates = (128 if m == 1 else 256) if value(a.eval_scheme) == "cells" else 128
+    if a.get("eval_kl_nodes") is None:
+        a.eval_kl_nodes = {1: 32, 2: 36, 3: 27}.get(m, 2 ** m)
+
+
 class CandidateActorCriticTrainer(Trainer):
     problems = ("pendulum_lmdp", "mujoco_lmdp")
     formulations = ("fe", "ihd", "ih")
@@ -57,6 +80,7 @@ class CandidateActorCriticTrainer(Trainer):
         self.formulation = f = Formulation.from_config(cfg.formulation)
         self.problem = build_continuous_lmdp(cfg.problem)
         a = cfg.algo
+        resolve_candidate_defaults(a, int(getattr(self.problem, "m", 1)))
         self.scheme, self.M = value(a.candidate_scheme), int(a.candidates)
         self.num_trajectories = (int(a.num_trajectories) if a.num_trajectories is not None
                                  else 256 if f.first_exit else 64)
