@@ -174,3 +174,19 @@ def test_kl_per_state_has_relative_accuracy(scale):
         # the old Σ π log(π/p0) was off by ~1e-17 absolute. What is left is the rows' own
         # rounding (Σ p0 = 1 ± 1e-16, times the tilt): ~1e-25 absolute where the tilts are 1e-9
         assert abs(kl[i] - float(exact)) <= 1e-9 * float(exact) + 1e-24, (i, kl[i], float(exact))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_average_cost_on_a_nearly_splitting_chain_by_renewal(seed):
+    """A lazy ring with 400–500-nat cost spikes: the optimal chain nearly splits at the spikes
+    (crossing probabilities below float64's range), so Newton's policy evaluations fail and the
+    eigenvector starts underflow. c* is then found as the rate at which the cycle from a
+    recurrent state back to itself is fair (a first-exit solve per trial rate, bisection;
+    docs/MATH.md §2b); 26 of 40 such rings verify this way, against 1 of 40 before."""
+    P, q, mu0 = lazy_ring(seed, 60, "spikes")
+    problem = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(60, bool)).validate("ih")
+    sol = lmdp.solve(problem, "ih")
+    rho = max(abs(np.linalg.eigvals(np.exp(-q)[:, None] * P)))      # Perron root, dense
+    assert abs(sol.objective + math.log(rho)) <= 1e-6 * abs(math.log(rho)) + 1e-12
+    scale = max(1.0, float(sol.v.abs().max()))
+    assert lmdp.bellman_residual(problem, sol.v, "ih", rho=sol.rho).abs().max() <= 1e-9 * scale

@@ -125,6 +125,15 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
         failures.append(f"{sol.method}: residual {sol.residual:.3g}")
         if best is None or sol.residual < best.residual:
             best = sol
+    if formulation.average_cost and problem.n <= RENEWAL_MAX_N:
+        try:
+            sol = _ih_renewal(problem)
+        except (NumericalError, SingularSystemError) as e:
+            failures.append(str(e))
+        else:
+            if _verified(sol):
+                return sol
+            failures.append(f"{sol.method}: residual {sol.residual:.3g}")
     if problem.n <= VALUE_ITERATION_MAX_N:
         v0 = best.v if best is not None and bool(torch.isfinite(best.v).all()) else None
         sol = solve_by_iteration(problem, formulation, gamma, tol=tol, v0=v0)
@@ -334,6 +343,89 @@ def _ih_scaled_eigenvector(problem: TabularProblem, s: torch.Tensor, max_iterati
     vv = sv - np.log(y)
     v = torch.from_numpy(vv - vv.min())
     return v, v, sigma
+
+
+RENEWAL_MAX_N = 5_000     # bisection on c*: ~60 sparse LU solves of n − 1 unknowns
+
+
+def _ih_renewal(problem: TabularProblem) -> Solution:
+    """Average cost as a first exit to a recurrent state r (docs/MATH.md §2b): for a rate c,
+    z_c(x) = E_P0[exp(−Σ (q − c)) up to the first visit to r] solves the linear system
+    (I − diag(e^{c−q}) P0_NN) z_N = e^{c−q} P0_{N r}  (N: every state but r, z(r) = 1),
+    and c* is the rate at which the cycle from r back to r is fair,
+    F(c) = c − q(r) + log Σ_x' P0(x'|r) z_c(x') = 0. F increases with c, and c* lies in
+    [min q, max q] (the passive chain's average cost bounds it above), so bisection finds it;
+    then v = −log z_{c*}, v(r) = 0. No policy is evaluated, so an optimal chain that nearly
+    splits (crossing probabilities below float64's range) is no obstacle, and where z is
+    representable after scaling by the cheapest path costs to r, the answer is verified by
+    its Bellman residual like any other. Beyond c_N, the rate at which avoiding r is itself fair, the series that
+    defines z_c diverges: the solve's answer is then not positive, and F counts as +∞."""
+    from .sweeping import stay_cost
+    n = problem.n
+    q = problem.q.numpy()
+    P = problem.scipy_P0().tocsr()
+    stay = stay_cost(problem.indptr.numpy(), problem.indices.numpy(), problem.log_p0.numpy(), q)
+    r = int(np.argmin(stay))
+    N = np.flatnonzero(np.arange(n) != r)
+    PNN = P[N][:, N].tocoo()
+    to_r = np.asarray(P[N][:, [r]].todense()).ravel()
+    row_r = P[r].tocoo()
+    loops = PNN.row == PNN.col
+    Pc = P.tocoo()
+    off = np.bincount(Pc.row[Pc.row != Pc.col], Pc.data[Pc.row != Pc.col], n)[N]   # mass leaving each state
+
+    # z spans e^{-(thousands)} where costs spike: solve for y = e^{s} z instead, s the cheapest
+    # path cost to r with step costs q − min q − log P0 ≥ 0 (Dijkstra), which keeps every entry
+    # of the scaled matrix at most e^{c − min q} (s_i ≤ q_i − min q − log P0_ij + s_j on each edge)
+    keep = Pc.row != Pc.col
+    w = q[Pc.row[keep]] - q.min() - np.log(Pc.data[keep]) + 1e-300   # csgraph drops zero weights
+    G = sp.csr_matrix((w, (Pc.col[keep], Pc.row[keep])), shape=(n, n))  # reversed: x' -> x
+    sv = csgraph.dijkstra(G, directed=True, indices=r)
+    sv = np.where(np.isfinite(sv), sv, 0.0)
+    sN = sv[N]
+    log_w_r = np.log(row_r.data) - sv[row_r.col]
+
+    def z_at(c: float):
+        with np.errstate(over="ignore", under="ignore"):
+            scale = np.exp(c - q[N])
+            # the diagonal 1 − e^{c−q}P0(x|x) from the edges that leave, as in _fe_scaled_solve
+            diag = np.ones(N.size)
+            rl = PNN.row[loops]
+            diag[rl] = -np.expm1(c - q[N][rl]) + scale[rl] * off[rl]
+            data = np.where(loops, 0.0, PNN.data * np.exp(sN[PNN.row] + c - q[N][PNN.row] - sN[PNN.col]))
+            A = sp.diags(diag, format="csr") - sp.csr_matrix((data, (PNN.row, PNN.col)), shape=(N.size, N.size))
+            rhs = np.zeros(N.size)
+            into = to_r > 0
+            rhs[into] = np.exp(sN[into] + c - q[N][into] + np.log(to_r[into]))
+            yN = SparseSystem(A, method="direct").solve(rhs)
+        if not (np.all(np.isfinite(yN)) and np.all(yN > 0)):
+            return None, math.inf
+        y = np.ones(n)
+        y[N] = yN
+        return y, c - q[r] + float(torch.logsumexp(torch.from_numpy(log_w_r + np.log(y[row_r.col])), 0))
+
+    # c* ∈ [min q, max q] (F(min q) ≤ 0: z ≤ 1 there; F(max q) ≥ 0: z ≥ 1)
+    lo, hi = float(q.min()), float(q.max()) + 1.0
+    z_lo, f_lo = z_at(lo)
+    if z_lo is None or f_lo > 0:
+        raise NumericalError("renewal: the return to the reference state is not fair below min q (no solution)")
+    z, it = z_lo, 0
+    for it in range(1, 200):
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:
+            break                          # the bracket is down to adjacent floats
+        z_mid, f_mid = z_at(mid)
+        if z_mid is not None and f_mid <= 0:
+            lo, z = mid, z_mid
+        else:
+            hi = mid
+    c = lo
+    if not np.all((z > Z_MIN) & (z < 1 / Z_MIN)):
+        raise NumericalError("renewal: the scaled z left float64's range")
+    v = torch.from_numpy(sv - np.log(z))
+    res = bellman_residual(problem, v, "ih", rho=c).abs().max().item()
+    return Solution(v=v, tilt=v, objective=c, log_pi=tilted_log_pi(problem, v), residual=res,
+                    iterations=it, method="renewal", rho=c)
 
 
 def _passive_value(problem, formulation, gamma) -> torch.Tensor:
