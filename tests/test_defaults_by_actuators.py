@@ -46,7 +46,7 @@ def test_given_values_are_kept_and_hopeless_tensor_products_refused():
 def test_a_two_actuator_model_trains_and_evaluates_as_a_continuous_lmdp_at_the_defaults(tmp_path):
     """Before: the run trained, then its final evaluation refused 128 cells (not a square)."""
     (tmp_path / "q.py").write_text("def q(qpos, qvel):\n    return 0.01 * (qpos ** 2).sum(-1)\n")
-    r = run_cli("train.py", "problem=mujoco_lmdp", "problem.model=arm2", "problem.q=q.py:q",
+    r = run_cli("train.py", "problem=mujoco_lmdp", "problem.model=arm2", "problem.q=q.py:q", "problem.sigma0=0.1",
                 "algo.iterations=1", "algo.num_trajectories=4", "algo.horizon=10", "algo.eval_rollouts=4",
                 "hydra.run.dir=run", cwd=str(tmp_path))
     assert r.returncode == 0, r.stderr
