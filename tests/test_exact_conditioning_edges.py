@@ -190,3 +190,33 @@ def test_average_cost_on_a_nearly_splitting_chain_by_renewal(seed):
     assert abs(sol.objective + math.log(rho)) <= 1e-6 * abs(math.log(rho)) + 1e-12
     scale = max(1.0, float(sol.v.abs().max()))
     assert lmdp.bellman_residual(problem, sol.v, "ih", rho=sol.rho).abs().max() <= 1e-9 * scale
+
+
+def weak_blocks(seed: int):
+    """Two blocks of states linked by 1e-14 … 1e-8, zero cost but for one 50-nat state (the
+    fuzzer's 'weak' family, drawn in its order)."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(4, 22))
+    P = rng.uniform(0, 1, (n, n)) * (rng.uniform(size=(n, n)) < .3)
+    h = n // 2
+    P[:h, h:] *= 10.0 ** rng.uniform(-14, -8, (h, n - h))
+    P[h:, :h] *= 10.0 ** rng.uniform(-14, -8, (n - h, h))
+    P += np.eye(n) * 1e-3
+    T = np.zeros(n, bool)
+    T[rng.integers(h, n)] = True
+    P[T] = np.eye(n)[T]
+    P /= P.sum(1, keepdims=True)
+    q = np.zeros(n)
+    q[rng.integers(n)] = 50
+    return make_problem(sp.csr_matrix(P), q, rng.dirichlet(np.ones(n)), T).validate("fe")
+
+
+def test_the_optimal_policy_of_a_nearly_closed_zero_cost_pocket_evaluates_to_j_star():
+    """A zero-cost state escaping with 3e-10 per step under Π*: the sparse solve's forward-error
+    bound was loose there and the evaluator returned +inf (J(Π*) = inf against J* = 8.02). A
+    system that small goes to GTH, exact at any conditioning, instead of +inf."""
+    problem = weak_blocks(31)
+    sol = lmdp.solve(problem, "fe")
+    ev = evaluate_policy(problem, sol.log_pi, "fe")
+    assert ev.improper.size == 0 and math.isfinite(ev.objective)
+    assert abs(ev.objective - sol.objective) <= 1e-7 * sol.objective

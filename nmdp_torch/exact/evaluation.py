@@ -430,6 +430,11 @@ class _ExitSystem:
                 xk, loose = x_lu, ~self.bad & ~(bound <= FORWARD_TOL * np.abs(x_lu))
             except (FactorizationTooLarge, NumericalError):   # no LU at this size: +inf where loose
                 self.sparse, (self._trusted, self.bad, self.method) = iterative, kept
+        if loose.any() and self.keep.size <= GTH_MAX_N:
+            # small enough for GTH, which is accurate at any conditioning: its answer, not +inf
+            # (measured: a zero-cost state escaping with 3e-10 per step made Π*'s J = inf)
+            self._use_fallback(None)
+            return gth_solve(*self._gth, bk)
         if loose.any():
             self.bad |= loose
             self.method = "sparse+inf"
