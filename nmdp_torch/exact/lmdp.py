@@ -240,21 +240,9 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
     if not (np.all(np.isfinite(scaled)) and np.all(np.isfinite(b))):
         v[torch.from_numpy(N)] = float("nan")
         return None, v
-    # The diagonal 1 − e^{−q_i} P0_ii cancels catastrophically at a nearly absorbing state with
-    # q_i ≈ 0 (P0_ii = 1 − 1e-12 keeps 4 digits of 1 − P0_ii, and A⁻¹ amplifies that by the
-    # exit time). Form it as −expm1(−q_i) + e^{−q_i} Σ_{j≠i} P0_ij instead, from the edges
-    # (P0_ii taken as 1 − Σ_{j≠i} P0_ij, as the jump-chain evaluator does).
-    loops = PNN.row == PNN.col
-    if loops.any():
-        Pc = P.tocoo()
-        off = np.bincount(Pc.row[Pc.row != Pc.col], Pc.data[Pc.row != Pc.col], problem.n)[N]
-        r = PNN.row[loops]
-        with np.errstate(over="ignore", under="ignore"):
-            diag = np.ones(N.size)
-            diag[r] = -np.expm1(-qN[r]) + np.exp(-qN[r]) * off[r]
-        scaled = np.where(loops, 0.0, scaled)
-    else:
-        diag = np.ones(N.size)
+    loops = PNN.row == PNN.col        # the self-loops go on the diagonal, formed without cancellation
+    diag = _loop_diagonal(P, N, loops, PNN.row[loops], -qN)
+    scaled = np.where(loops, 0.0, scaled)
     A = sp.diags(diag, format="csr") - sp.csr_matrix((scaled, (PNN.row, PNN.col)), shape=(N.size, N.size))
     y = SparseSystem(A).solve(b)
     good = np.isfinite(y) & (y > Z_MIN) & (y < 1.0 / Z_MIN)
@@ -345,7 +333,7 @@ def _ih_scaled_eigenvector(problem: TabularProblem, s: torch.Tensor, max_iterati
     return v, v, sigma
 
 
-RENEWAL_MAX_N = 5_000     # bisection on c*: ~60 sparse LU solves of n − 1 unknowns
+RENEWAL_MAX_N = 5_000     # bisection on c*: ~85 sparse LU solves of n − 1 unknowns
 
 
 def _ih_renewal(problem: TabularProblem) -> Solution:
@@ -358,8 +346,9 @@ def _ih_renewal(problem: TabularProblem) -> Solution:
     then v = −log z_{c*}, v(r) = 0. No policy is evaluated, so an optimal chain that nearly
     splits (crossing probabilities below float64's range) is no obstacle, and where z is
     representable after scaling by the cheapest path costs to r, the answer is verified by
-    its Bellman residual like any other. Beyond c_N, the rate at which avoiding r is itself fair, the series that
-    defines z_c diverges: the solve's answer is then not positive, and F counts as +∞."""
+    its Bellman residual like any other. Beyond c_N, the rate at which avoiding r is itself
+    fair, the series that defines z_c diverges: the solve's answer is then not positive, and F
+    counts as +∞."""
     from .sweeping import stay_cost
     n = problem.n
     q = problem.q.numpy()
@@ -371,27 +360,17 @@ def _ih_renewal(problem: TabularProblem) -> Solution:
     to_r = np.asarray(P[N][:, [r]].todense()).ravel()
     row_r = P[r].tocoo()
     loops = PNN.row == PNN.col
-    Pc = P.tocoo()
-    off = np.bincount(Pc.row[Pc.row != Pc.col], Pc.data[Pc.row != Pc.col], n)[N]   # mass leaving each state
-
     # z spans e^{-(thousands)} where costs spike: solve for y = e^{s} z instead, s the cheapest
-    # path cost to r with step costs q − min q − log P0 ≥ 0 (Dijkstra), which keeps every entry
-    # of the scaled matrix at most e^{c − min q} (s_i ≤ q_i − min q − log P0_ij + s_j on each edge)
-    keep = Pc.row != Pc.col
-    w = q[Pc.row[keep]] - q.min() - np.log(Pc.data[keep]) + 1e-300   # csgraph drops zero weights
-    G = sp.csr_matrix((w, (Pc.col[keep], Pc.row[keep])), shape=(n, n))  # reversed: x' -> x
-    sv = csgraph.dijkstra(G, directed=True, indices=r)
+    # path cost to r with step costs q − min q − log P0 ≥ 0, which keeps every entry of the
+    # scaled matrix at most e^{c − min q} (s_i ≤ q_i − min q − log P0_ij + s_j on each edge)
+    sv, _ = _cheapest_paths(P.tocoo(), q - q.min(), np.arange(n) == r)
     sv = np.where(np.isfinite(sv), sv, 0.0)
     sN = sv[N]
     log_w_r = np.log(row_r.data) - sv[row_r.col]
 
     def z_at(c: float):
         with np.errstate(over="ignore", under="ignore"):
-            scale = np.exp(c - q[N])
-            # the diagonal 1 − e^{c−q}P0(x|x) from the edges that leave, as in _fe_scaled_solve
-            diag = np.ones(N.size)
-            rl = PNN.row[loops]
-            diag[rl] = -np.expm1(c - q[N][rl]) + scale[rl] * off[rl]
+            diag = _loop_diagonal(P, N, loops, PNN.row[loops], c - q[N])
             data = np.where(loops, 0.0, PNN.data * np.exp(sN[PNN.row] + c - q[N][PNN.row] - sN[PNN.col]))
             A = sp.diags(diag, format="csr") - sp.csr_matrix((data, (PNN.row, PNN.col)), shape=(N.size, N.size))
             rhs = np.zeros(N.size)
@@ -432,6 +411,41 @@ def _passive_value(problem, formulation, gamma) -> torch.Tensor:
     return evaluate_policy(problem, problem.log_p0, formulation, gamma).v
 
 
+def _cheapest_paths(P: sp.coo_matrix, step_cost: np.ndarray, targets: np.ndarray):
+    """Dijkstra on the reversed graph: the cheapest cost from every state to ``targets`` (0
+    there), each step x -> x' costing step_cost(x) − log P0(x'|x) ≥ 0 (self-loops ignored; +inf
+    where no target is reachable). Returns the costs and the graph (a virtual source n joined to
+    the targets), for a breadth-first pass over the same tree."""
+    n = step_cost.size
+    w = step_cost[P.row] - np.log(P.data) + 1e-300   # csgraph treats 0 weights as missing edges
+    keep = P.row != P.col
+    t = np.flatnonzero(targets)
+    rows = np.concatenate([P.col[keep], np.full(t.size, n)])   # reversed: x' -> x
+    cols = np.concatenate([P.row[keep], t])
+    data = np.concatenate([w[keep], np.full(t.size, 1e-300)])
+    G = sp.csr_matrix((data, (rows, cols)), shape=(n + 1, n + 1))
+    return csgraph.dijkstra(G, directed=True, indices=n)[:n], G
+
+
+def _loop_diagonal(P: sp.csr_matrix, rows: np.ndarray, loops: np.ndarray, loop_rows: np.ndarray,
+                   log_scale: np.ndarray) -> np.ndarray:
+    """The diagonal 1 − e^{log_scale} P0(x|x) of a z system over the states ``rows`` (``loops``
+    marks which have a self-loop, ``loop_rows`` their positions), formed as
+    −expm1(log_scale) + e^{log_scale} Σ_{x'≠x} P0(x'|x) from the edges that leave: by subtraction
+    it cancels at a nearly absorbing state with a rate near 0 (P0(x|x) = 1 − 1e-12 keeps 4
+    digits of 1 − P0(x|x), and A⁻¹ amplifies that by the exit time). P0's rows are taken as
+    exactly stochastic, as the jump-chain evaluator takes them."""
+    diag = np.ones(rows.size)
+    if not loops.any():
+        return diag
+    Pc = P.tocoo()
+    away = Pc.row != Pc.col
+    off = np.bincount(Pc.row[away], Pc.data[away], P.shape[0])[rows]
+    with np.errstate(over="ignore", under="ignore"):
+        diag[loop_rows] = -np.expm1(log_scale[loop_rows]) + np.exp(log_scale[loop_rows]) * off[loop_rows]
+    return diag
+
+
 def _path_value(problem: TabularProblem, targets: np.ndarray, with_hops: bool = False):
     """A starting point for Newton where z underflows: the cost of the cheapest deterministic
     path to ``targets``, each step x -> x' costing q(x) − log P0(x'|x) (the LMDP cost of moving
@@ -441,16 +455,8 @@ def _path_value(problem: TabularProblem, targets: np.ndarray, with_hops: bool = 
     q = problem.q.numpy()
     if q.min() < 0:
         return (problem.q.clone(), 0) if with_hops else problem.q.clone()
-    P = problem.scipy_P0().tocoo()
+    d, G = _cheapest_paths(problem.scipy_P0().tocoo(), q, targets)
     n = problem.n
-    w = q[P.row] - np.log(P.data) + 1e-300   # csgraph treats 0 weights as missing edges
-    keep = P.row != P.col
-    t = np.flatnonzero(targets)
-    rows = np.concatenate([P.col[keep], np.full(t.size, n)])   # reversed: x' -> x
-    cols = np.concatenate([P.row[keep], t])
-    data = np.concatenate([w[keep], np.full(t.size, 1e-300)])
-    G = sp.csr_matrix((data, (rows, cols)), shape=(n + 1, n + 1))
-    d = csgraph.dijkstra(G, directed=True, indices=n)[:n]
     v = np.where(targets, q, d)
     path = torch.from_numpy(np.where(np.isfinite(v), v, q.max() * n))
     if not with_hops:
