@@ -220,3 +220,23 @@ def test_the_optimal_policy_of_a_nearly_closed_zero_cost_pocket_evaluates_to_j_s
     ev = evaluate_policy(problem, sol.log_pi, "fe")
     assert ev.improper.size == 0 and math.isfinite(ev.objective)
     assert abs(ev.objective - sol.objective) <= 1e-7 * sol.objective
+
+
+def test_a_cheaper_transient_pocket_is_refused_beside_a_closed_class_too_large_to_eigensolve():
+    """The closed class here has 2500 states with unequal costs (no dense eigensolve): its
+    Collatz–Wielandt upper bound on the Perron root still settles it."""
+    rng = np.random.default_rng(0)
+    n_ring = 2500
+    n = n_ring + 2
+    P = np.zeros((n, n))
+    ring = np.arange(n_ring)
+    P[ring, ring] = 0.5
+    P[ring, (ring + 1) % n_ring] = 0.5
+    P[n_ring:, n_ring:] = [[0.5, 0.5 - 1e-6], [0.5 - 1e-6, 0.5]]
+    P[n_ring:, 0] = 1e-6
+    q = np.concatenate([rng.uniform(1, 2, n_ring), [0.1, 0.1]])
+    problem = make_problem(sp.csr_matrix(P), q, np.full(n, 1 / n), np.zeros(n, bool))
+    with pytest.raises(ProblemError, match="cost rate"):
+        problem.validate("ih")
+    q[n_ring:] = 3.0                # now lingering in the pocket is the dearer choice
+    make_problem(sp.csr_matrix(P), q, np.full(n, 1 / n), np.zeros(n, bool)).validate("ih")

@@ -101,10 +101,10 @@ def kl_per_state(problem: TabularProblem, log_pi: torch.Tensor) -> torch.Tensor:
     c = torch.full((n,), -torch.inf, dtype=d.dtype).scatter_reduce(0, row, on_top, reduce="amax", include_self=True)
     c = torch.where(torch.isfinite(c), c, torch.zeros_like(c))
     delta = d - c[row]
-    p0 = torch.exp(problem.log_p0)
-    with torch.no_grad():
-        big = delta > 1.0     # p0·expm1(δ) without overflowing e^δ where p0 is tiny
-        excess = torch.where(big, torch.exp(problem.log_p0 + delta.clamp_max(700.0)) - p0, p0 * torch.expm1(delta.clamp_max(1.0)))
+    p0 = problem.p0
+    # p0·expm1(δ), without overflowing e^δ where p0 is tiny and δ large
+    excess = torch.where(delta > 1.0, torch.exp(problem.log_p0 + delta.clamp_max(700.0)) - p0,
+                         p0 * torch.expm1(delta.clamp_max(1.0)))
     # log1p form where Z is near 1 (no cancellation); logsumexp where Z is far from 1
     near_one = torch.zeros(n, dtype=d.dtype).index_add(0, row, excess)
     log_z = torch.where(near_one.abs() < 0.5, torch.log1p(near_one.clamp(-0.5, 0.5)),
@@ -384,7 +384,7 @@ class _ExitSystem:
                 raise NumericalError(f"policy evaluation: the values of {int(beyond.sum())} states are beyond "
                                      "float64's range and their costs have mixed signs")
             self.bad |= beyond
-            self.method = self.method + "+inf" if not self.method.endswith("+inf") else self.method
+            self.method = self.method.removesuffix("+inf") + "+inf"
         x = np.full(self.m, np.inf)
         x[self.keep] = np.where(self.bad, np.inf, xk)
         if np.all(np.isfinite(xk)):
@@ -493,13 +493,8 @@ def gth_factor(A: np.ndarray, exit_prob: np.ndarray) -> tuple[np.ndarray, np.nda
 def gth_solve(L: np.ndarray, U: np.ndarray, b: np.ndarray, transpose: bool = False) -> np.ndarray:
     """Solve with GTH factors; b is split into its signs so each triangular solve is
     subtraction-free."""
-    out = np.zeros_like(b, dtype=np.float64)
-    with np.errstate(over="ignore", invalid="ignore"):   # values past float64: the caller flags them
-        return _gth_solve_signed(L, U, b, transpose, out)
-
-
-def _gth_solve_signed(L, U, b, transpose, out):
     from scipy.linalg import solve_triangular
+    out = np.zeros_like(b, dtype=np.float64)
     for sign in (1.0, -1.0):
         part = np.maximum(sign * b, 0.0)
         if not part.any():
@@ -510,7 +505,8 @@ def _gth_solve_signed(L, U, b, transpose, out):
         else:
             y = solve_triangular(L, part, lower=True, unit_diagonal=True, check_finite=False)
             x = solve_triangular(U, y, lower=False, check_finite=False)
-        out += sign * x
+        with np.errstate(over="ignore", invalid="ignore"):   # values past float64: the caller flags them
+            out += sign * x
     return out
 
 

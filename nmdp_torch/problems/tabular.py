@@ -218,17 +218,18 @@ class TabularProblem:
         hi = np.full(ncomp, -np.inf)
         np.minimum.at(lo, labels, log_r)
         np.maximum.at(hi, labels, log_r)
-        closed_lo = lo[closed]
-        suspects = [c for c in np.flatnonzero(hi >= closed_lo) if c != closed]
+        suspects = [c for c in np.flatnonzero(hi >= lo[closed]) if c != closed]
         if not suspects:
             return
+        order = np.argsort(labels, kind="stable")             # each component's states, once
+        starts = np.concatenate([[0], np.cumsum(np.bincount(labels, minlength=ncomp))])
 
         def log_root(c: int) -> float | None:
-            idx = np.flatnonzero(labels == c)
-            if idx.size > 2000:
-                return None            # too large to settle here; the solver still verifies its answer
             if lo[c] == hi[c]:
-                return float(lo[c])    # equal row sums: that is the root
+                return float(lo[c])    # equal row sums (a single state, say): that is the root
+            idx = order[starts[c]:starts[c + 1]]
+            if idx.size > 2000:
+                return None            # too large for a dense eigensolve: only its bounds are known
             local = -np.ones(self.n, dtype=np.int64)
             local[idx] = np.arange(idx.size)
             e = inside & (labels[P.row] == c)
@@ -238,13 +239,16 @@ class TabularProblem:
             rho = float(np.max(np.abs(np.linalg.eigvals(G))))
             return math.log(rho) - shift if rho > 0 else -math.inf
 
-        root_closed = log_root(closed)
-        if root_closed is None:
-            return
+        root = log_root(closed)
+        # the closed class's root, or where it is too large to solve, its upper bound (a suspect
+        # at or above that is certainly no cheaper to leave)
+        root_closed = root if root is not None else float(hi[closed])
         for c in suspects:
             root = log_root(c)
-            if root is not None and root >= root_closed - 1e-12 * max(1.0, abs(root_closed)):
-                first = int(np.flatnonzero(labels == c)[0])
+            if root is None:
+                root = float(lo[c])    # its lower bound: refuse only what is certain
+            if root >= root_closed - 1e-12 * max(1.0, abs(root_closed)):
+                first = int(order[starts[c]])
                 raise ProblemError("q", f"average cost: the transient states of this state's component can stay "
                                    f"among themselves forever at cost rate {-root:.6g}, not more than the closed "
                                    f"class's {-root_closed:.6g}, so the optimum never settles in the closed class "
