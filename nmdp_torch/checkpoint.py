@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 
+from .config.validate import GROUPS
 from .errors import UserError
 
 FORMAT = 1
@@ -97,7 +98,6 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict
     return ckpt
 
 
-GROUPS = ("problem", "formulation", "policy", "critic", "algo")
 
 
 def _damage(ckpt: dict[str, Any]) -> str | None:

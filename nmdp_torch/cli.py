@@ -13,7 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import config, distributed
 from .checkpoint import load_checkpoint, write_json
-from .config.validate import validate
+from .config.validate import GROUPS, validate
 from .errors import NonFiniteError, UserError
 from .exact.evaluation import NumericalError
 from .logger import say
@@ -42,7 +42,8 @@ def user_errors(run_dir: str | None = None):
     except (MemoryError, RuntimeError) as e:
         # numpy's and torch's allocators: a problem, horizon or batch too large for this machine
         text = str(e)
-        if not isinstance(e, MemoryError) and "allocate" not in text and "out of memory" not in text:
+        if not isinstance(e, MemoryError) and not any(
+                m in text for m in ("can't allocate memory", "Cannot allocate memory", "out of memory")):
             raise
         first = (text.strip().splitlines() or [type(e).__name__])[0].strip()
         say(f"error: out of memory ({first}): make the problem, horizon or number of rollouts smaller")
@@ -68,7 +69,6 @@ def _run_dir() -> str:
     return HydraConfig.get().runtime.output_dir
 
 
-_GROUPS = ("problem", "formulation", "policy", "critic", "algo")
 
 
 def _key(override: str) -> str:
@@ -92,7 +92,7 @@ def resume_argv(argv: list[str]) -> list[str]:
         new = [a for a in argv[1:] if not a.startswith("-") and "=" in a and not a.startswith("resume=")
                and not _key(a).startswith("hydra.")]
         # naming the checkpoint's own option again is harmless; another one is not
-        changed = [o for o in new if _key(o) in _GROUPS and o not in ckpt.get("overrides", [])]
+        changed = [o for o in new if _key(o) in GROUPS and o not in ckpt.get("overrides", [])]
         if changed:
             raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")
     mine = {_key(o) for o in new}
@@ -101,7 +101,7 @@ def resume_argv(argv: list[str]) -> list[str]:
 
 
 def _check_same_groups(cfg: DictConfig, saved: DictConfig) -> None:
-    changed = [f"{g}={cfg[g].name} (checkpoint: {g}={saved[g].name})" for g in _GROUPS
+    changed = [f"{g}={cfg[g].name} (checkpoint: {g}={saved[g].name})" for g in GROUPS
                if str(config.value(cfg[g].name)) != str(config.value(saved[g].name))]
     if changed:
         raise UserError(f"resume keeps the checkpoint's config groups; cannot change {', '.join(changed)}")

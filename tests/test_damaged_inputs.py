@@ -130,7 +130,7 @@ def test_a_user_function_misbehaving_mid_run_is_one_line():
     with pytest.raises(UserError, match=r"problem.cost failed during the run on a batch of shape \(4, 7\): "
                                         r"RuntimeError: boom$"):
         guard_user_function(raises, "problem.cost")(q, v, u)
-    with pytest.raises(UserError, match=r"batch shape \(4, 7\), got \(4, 7, 1\)"):
+    with pytest.raises(UserError, match=r"batch shape \(4, 7\) of its inputs, got \(4, 7, 1\)"):
         guard_user_function(lambda q, v, u: q[..., :1], "problem.cost")(q, v, u)
     with pytest.raises(UserError, match="real numbers, got torch.complex128"):
         guard_user_function(lambda q, v, u: q.sum(-1).to(torch.complex128), "problem.cost")(q, v, u)

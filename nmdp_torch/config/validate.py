@@ -106,7 +106,8 @@ RANGES: dict[str, Range] = {
 }
 
 #: integer-valued keys (a float there would have failed Hydra's type check already)
-_GROUPS = ("problem", "formulation", "policy", "critic", "algo")
+#: the config groups (layers); a checkpoint's state belongs to them, so resume may not change them
+GROUPS = ("problem", "formulation", "policy", "critic", "algo")
 
 
 def _numbers(value: Any) -> list[float]:
@@ -127,8 +128,8 @@ def validate(cfg: DictConfig) -> None:
         key = missing[0]
         hint = " (python train.py problem=lmdp_file problem.path=FILE.npz)" if key == "problem.path" else ""
         raise ConfigError(f"{key} is required: give it on the command line, {key}=...{hint}")
-    items = [(k, cfg[k]) for k in cfg if k not in _GROUPS and k in RANGES]
-    for g in _GROUPS:
+    items = [(k, cfg[k]) for k in cfg if k not in GROUPS and k in RANGES]
+    for g in GROUPS:
         if g in cfg and isinstance(cfg[g], DictConfig):
             items += [(f"{g}.{k}", cfg[g][k]) for k in cfg[g] if f"{g}.{k}" in RANGES]
     for key, value in items:

@@ -32,6 +32,11 @@ def read_npz(path: str) -> dict[str, np.ndarray]:
         raise UserError(f"{path}: truncated or damaged npz archive ({_first_line(e)})") from None
 
 
+def is_real_dtype(dtype: np.dtype) -> bool:
+    """Integers or floats: not complex (whose imaginary part a cast would drop), bool or text."""
+    return bool(np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating))
+
+
 def _is_text(head: bytes) -> bool:
     try:
         head.decode("utf-8")

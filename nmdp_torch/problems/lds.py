@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, ProblemError
-from .files import read_npz
+from .files import is_real_dtype, read_npz
 
 DTYPE = torch.float64
 SYM_TOL = 1e-10      # relative asymmetry tolerated in covariances and cost matrices
@@ -313,7 +313,7 @@ def load_lds_file(path: str) -> LDSProblem:
 
     def real(key: str, ndim: int) -> torch.Tensor:
         arr = arrays[key]
-        if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        if not is_real_dtype(arr.dtype):
             raise ProblemError(key, f"must be a real numeric array, got dtype {arr.dtype}")
         if arr.ndim != ndim:
             raise ProblemError(key, f"must have {ndim} dimension(s), got shape {arr.shape}")

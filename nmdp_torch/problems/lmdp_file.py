@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ProblemError
-from .files import read_npz
+from .files import is_real_dtype, read_npz
 from .tabular import TabularProblem, make_problem, validate_csr_structure
 
 REQUIRED = ("P0_indptr", "P0_indices", "P0_data", "q", "mu0", "terminal")
@@ -42,17 +42,12 @@ def load_lmdp_file(path: str, cost_type: str = "lmdp") -> TabularProblem:
                                        and np.isin(terminal, (0, 1)).all()):
         raise ProblemError("terminal", f"must be boolean, got dtype {terminal.dtype}")
     for key in ("q", "mu0", "P0_data", "features"):
-        if key in arrays and not _real(np.asarray(arrays[key]).dtype):
+        if key in arrays and not is_real_dtype(np.asarray(arrays[key]).dtype):
             raise ProblemError(key, f"must hold real numbers, got dtype {np.asarray(arrays[key]).dtype}")
     P = sp.csr_matrix((values.astype(np.float64), indices, indptr), shape=(n, n))
     features = arrays.get("features")
     return make_problem(P, q, arrays["mu0"], terminal.astype(bool), cost_type=cost_type,
                         features=features, name=os.path.splitext(os.path.basename(path))[0])
-
-
-def _real(dtype: np.dtype) -> bool:
-    """Integers or floats: not complex (whose imaginary part a cast would drop), bool or text."""
-    return bool(np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating))
 
 
 def save_lmdp_file(path: str, problem: TabularProblem) -> None:

@@ -244,17 +244,22 @@ def check_user_function(what: str, fn: Callable, args: tuple, boolean: bool = Fa
     if changed:   # the states it is given are the trajectory's own: writing them corrupts the run
         raise UserError(f"{what}: modifies its input {', '.join(changed)} in place; compute on a copy "
                         f"(e.g. q = qpos.clone())")
-    if not isinstance(out, torch.Tensor) or tuple(out.shape) != (2, 3):
-        shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
-        raise UserError(f"{what}: must return a tensor of the batch shape (2, 3) for inputs of "
-                        f"shape (2, 3, ·), got {shape}")
+    _check_output(what, out, (2, 3), boolean)
+    if not boolean and not torch.isfinite(out.to(D)).all():
+        raise UserError(f"{what}: returned non-finite values at the start state")
+    return out
+
+
+def _check_output(what: str, out, batch: tuple, boolean: bool) -> None:
+    """One line if a user function's output is not a tensor of its inputs' batch shape, or not
+    of the kind asked for (a bool tensor for a predicate, real numbers otherwise)."""
+    if not isinstance(out, torch.Tensor) or tuple(out.shape) != batch:
+        got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise UserError(f"{what}: must return a tensor of the batch shape {batch} of its inputs, got {got}")
     if boolean and out.dtype is not torch.bool:
         raise UserError(f"{what}: must return a bool tensor, got {out.dtype}")
     if not boolean and (out.is_complex() or out.dtype is torch.bool):
         raise UserError(f"{what}: must return real numbers, got {out.dtype}")
-    if not boolean and not torch.isfinite(out.to(D)).all():
-        raise UserError(f"{what}: returned non-finite values at the start state")
-    return out
 
 
 def guard_user_function(fn: Optional[Callable], what: str, boolean: bool = False) -> Optional[Callable]:
@@ -274,17 +279,8 @@ def guard_user_function(fn: Optional[Callable], what: str, boolean: bool = False
             shape = tuple(args[0].shape[:-1])
             raise UserError(f"{what} failed during the run on a batch of shape {shape}: "
                             f"{type(e).__name__}: {e}".splitlines()[0]) from None
-        batch = tuple(args[0].shape[:-1])
-        if not isinstance(out, torch.Tensor) or tuple(out.shape) != batch:
-            got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
-            raise UserError(f"{what}: must return a tensor of its inputs' batch shape {batch}, got {got}")
-        if boolean:
-            if out.dtype is not torch.bool:
-                raise UserError(f"{what}: must return a bool tensor, got {out.dtype}")
-            return out
-        if out.is_complex() or out.dtype is torch.bool:
-            raise UserError(f"{what}: must return real numbers, got {out.dtype}")
-        return out if out.dtype is D else out.to(D)
+        _check_output(what, out, tuple(args[0].shape[:-1]), boolean)
+        return out if boolean or out.dtype is D else out.to(D)
 
     guarded.__wrapped__ = fn
     return guarded

@@ -60,6 +60,9 @@ class GradientStep:
 CONVERGED = 1e-14   # exact gradients: a step that lowers J by less than this (relative) is rounding
 
 
+TRUNCATION_PATIENCE = 10     # iterations of mostly unexited rollouts before the warning
+
+
 class ActorCriticTrainer(Trainer):
     problems = TABULAR
     formulations = ("fe", "ihd", "ih")
@@ -97,6 +100,7 @@ class ActorCriticTrainer(Trainer):
         self.all_successors = self.problem.successors()
         self.last_step_kl = math.inf   # KL of the previous policy step (critic memory reuse)
         self._last_objective, self._last_objective_iteration = math.nan, -1
+        self._truncated_run, self._warned_truncated = 0, False   # first exit: rollouts cut at the horizon
 
     def _solve_optimum(self):
         p = self.problem
@@ -138,13 +142,12 @@ class ActorCriticTrainer(Trainer):
         3.2e11 with 0 of 64 rollouts exiting)."""
         # only when it persists: early rollouts of the passive policy are often cut short (the
         # default grid's exit 20 % within 200 steps at first) and training fixes that itself
-        self._truncated_run = getattr(self, "_truncated_run", 0) + 1 if exit_fraction < 0.5 else 0
-        if self._truncated_run == 10 and not getattr(self, "_warned_truncated", False) and self.rank == 0:
+        self._truncated_run = self._truncated_run + 1 if exit_fraction < 0.5 else 0
+        if self._truncated_run == TRUNCATION_PATIENCE and not self._warned_truncated and self.rank == 0:
             self._warned_truncated = True
-            say(f"warning: for 10 iterations at most half of the rollouts reached a terminal state within "
-                f"algo.horizon={int(self.cfg.algo.horizon)} steps ({exit_fraction:.0%} in the last): the critic "
-                f"sees truncated returns; "
-                f"raise algo.horizon (or use critic=exact to check)")
+            say(f"warning: for {TRUNCATION_PATIENCE} iterations at most half of the rollouts reached a terminal "
+                f"state within algo.horizon={int(self.cfg.algo.horizon)} steps ({exit_fraction:.0%} in the last): "
+                f"the critic sees truncated returns; raise algo.horizon (or use critic=exact to check)")
 
     def step_kl(self, step: GradientStep, before: torch.Tensor) -> float:
         """How far the policy just moved: the μ-averaged KL(Π_old ‖ Π_new) over visited states."""
