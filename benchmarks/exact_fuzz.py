@@ -93,7 +93,33 @@ ap.add_argument("--seeds", type=int, nargs=2, default=[0, 60], metavar=("FIRST",
 ap.add_argument("--dps", type=int, default=200, help="mpmath digits (50 do not resolve J ~ 1e100 systems)")
 ap.add_argument("--vi-tol", type=float, default=1e-15, help="value-iteration reference: stop at this step")
 ap.add_argument("--name", default="exact_fuzz")
+ap.add_argument("--lazy-rings", type=int, default=0, metavar="K",
+                help="instead: average cost on K lazy 60-state rings with 400-500-nat cost spikes (the "
+                     "nearly splitting chains of docs/MATH.md §2a, the generator of "
+                     "tests/test_exact_conditioning_edges.py), counting the verified solves")
 args = ap.parse_args()
+if args.lazy_rings:
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+    from test_exact_conditioning_edges import lazy_ring
+    rows = []
+    for seed in range(args.lazy_rings):
+        P, q, mu0 = lazy_ring(seed, 60, "spikes")
+        prob = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(60, bool)).validate("ih")
+        dense = -math.log(max(abs(np.linalg.eigvals(np.exp(-q)[:, None] * P))))
+        try:
+            sol = lmdp.solve(prob, "ih")
+            rows.append({"seed": seed, "method": sol.method, "c": sol.objective, "dense": dense,
+                         "off_dense": abs(sol.objective - dense)})
+        except NumericalError as e:
+            rows.append({"seed": seed, "method": None, "error": str(e)[:200]})
+        print(rows[-1], flush=True)
+    ok = [r for r in rows if r["method"]]
+    print(f"{len(ok)} of {len(rows)} verified ({sum(r['method'] == 'renewal' for r in ok)} by renewal); "
+          f"largest |c − c*(dense eigensolve)| {max((r['off_dense'] for r in ok), default=float('nan')):.2g} "
+          f"(absolute: c* is 1e-12 … 1e-6 here, and a dense eigenvalue near 1 is good to ~1e-16 only)")
+    with open(os.path.join(os.path.dirname(__file__), "results", f"{args.name}.json"), "w") as fh:
+        json.dump({"lazy_rings": args.lazy_rings, "rows": rows}, fh, indent=2)
+    sys.exit(0)
 mpmath.mp.dps = args.dps
 for s in range(*args.seeds):
     rng = np.random.default_rng(1000 + s)

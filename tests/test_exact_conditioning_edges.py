@@ -187,7 +187,9 @@ def test_average_cost_on_a_nearly_splitting_chain_by_renewal(seed):
     problem = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(60, bool)).validate("ih")
     sol = lmdp.solve(problem, "ih")
     rho = max(abs(np.linalg.eigvals(np.exp(-q)[:, None] * P)))      # Perron root, dense
-    assert abs(sol.objective + math.log(rho)) <= 1e-6 * abs(math.log(rho)) + 1e-12
+    # absolute: c* is ~1e-7 here and comes from quantities of order 1 (60-digit eigenvalues
+    # agree with ours to ~1e-16 absolute, 3e-7 relative)
+    assert abs(sol.objective + math.log(rho)) <= 1e-13
     scale = max(1.0, float(sol.v.abs().max()))
     assert lmdp.bellman_residual(problem, sol.v, "ih", rho=sol.rho).abs().max() <= 1e-9 * scale
 
