@@ -103,7 +103,7 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict
 def _damage(ckpt: dict[str, Any]) -> str | None:
     """What is wrong with a loaded checkpoint's contents, in words, or None. A trainer only
     ever writes non-negative counters, its resolved config with every group named, and a state
-    without NaN (a diverged run stops before it saves)."""
+    of real tensors without NaN."""
     from omegaconf import DictConfig, OmegaConf
     for key, kind in (("iteration", int), ("samples", int), ("wall_time_s", (int, float)),
                       ("config", str), ("overrides", list), ("state", dict), ("torch_rng", torch.Tensor)):
@@ -127,16 +127,19 @@ def _damage(ckpt: dict[str, Any]) -> str | None:
     missing = [g for g in GROUPS if not isinstance(cfg.get(g), DictConfig) or "name" not in cfg[g]]
     if missing:
         return f"its config names no {', '.join(missing)}"
-    bad = _first_nan(ckpt["state"], "state")
-    return f"NaN in {bad}" if bad else None
+    return _bad_tensor(ckpt["state"], "state")
 
 
-def _first_nan(obj: Any, where: str) -> str | None:
+def _bad_tensor(obj: Any, where: str) -> str | None:
+    """The first tensor in a state that no trainer writes: NaN (a diverged run stops before it
+    saves) or complex (loading would silently drop the imaginary part)."""
     if isinstance(obj, torch.Tensor):
-        return where if obj.is_floating_point() and bool(torch.isnan(obj).any()) else None
+        if obj.is_complex():
+            return f"a complex tensor at {where}"
+        return f"NaN in {where}" if obj.is_floating_point() and bool(torch.isnan(obj).any()) else None
     items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
     for k, v in items:
-        found = _first_nan(v, f"{where}/{k}")
+        found = _bad_tensor(v, f"{where}/{k}")
         if found:
             return found
     return None

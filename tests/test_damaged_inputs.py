@@ -53,6 +53,8 @@ def _damaged(ckpt: dict, how: str) -> dict:
         c["state"]["policy"]["tilt.f"] = torch.full_like(c["state"]["policy"]["tilt.f"], float("nan"))
     elif how == "overrides not strings":
         c["overrides"] = [1, 2]
+    elif how == "complex parameters":     # load_state_dict would drop the imaginary part silently
+        c["state"]["policy"]["tilt.f"] = c["state"]["policy"]["tilt.f"].to(torch.complex128)
     return c
 
 
@@ -60,6 +62,7 @@ def _damaged(ckpt: dict, how: str) -> dict:
     ("no state", "no 'state' entry"), ("negative iteration", "'iteration' is -5"),
     ("config not a mapping", "config names no problem"), ("config without groups", "config names no problem"),
     ("NaN parameters", "NaN in state/policy/tilt.f"), ("overrides not strings", "'overrides' holds"),
+    ("complex parameters", "a complex tensor at state/policy/tilt.f"),
 ])
 def test_a_checkpoint_with_damaged_contents_is_refused_in_one_line(good_checkpoint, tmp_path, how, message):
     ckpt = torch.load(good_checkpoint, weights_only=True)
