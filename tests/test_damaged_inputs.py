@@ -191,9 +191,9 @@ def test_an_lds_horizon_that_cannot_fit_in_memory_is_refused_before_building_it(
     n, p = 3, 2
     arrays = dict(A=np.eye(n) * 0.9, B=np.ones((n, p)), Sigma=np.eye(p), m0=np.ones(n), S0=np.eye(n),
                   T=np.array(10 ** 12), Q=np.eye(n), R=np.eye(p), QT=np.eye(n))
-    with pytest.raises(ProblemError, match="GiB are free"):
+    with pytest.raises(ProblemError, match="this machine has"):
         load_lds_file(_save(tmp_path / "long.npz", arrays))
-    with pytest.raises(ProblemError, match="GiB are free"):
+    with pytest.raises(ProblemError, match="this machine has"):
         scalar_example(horizon=10 ** 12)
 
 

@@ -357,17 +357,19 @@ def load_lds_file(path: str) -> LDSProblem:
 
 
 def _check_fits_in_memory(T: int, n: int, p: int) -> None:
-    """Refuse a horizon whose per-step gains and moments could never fit, before building them
-    (T = 10⁹ took the machine's memory building its step list): the gains K_t (p×n), their
-    gradient and L-BFGS history, and the propagated means and covariances (n×n) are all per step."""
-    need = 8 * T * (24 * p * n + 3 * n * n)          # bytes: ~20 p×n and ~3 n×n float64 per step
-    try:
-        avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    """Refuse a horizon whose per-step gains could never fit in this machine, before building
+    anything (T = 10⁹ took the machine's memory building its list of steps)."""
+    # bytes: a lower bound, so that only what can never fit is refused: the gains and their
+    # gradient (2 p×n float64 per step; L-BFGS's history and the moments come on top) and the
+    # cost terms' list of steps (~48 bytes of Python per step)
+    need = T * (16 * p * n + 48)
+    try:   # the machine's physical memory, not what is free now: refuse only what can never fit
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):    # not on Linux: no bound to compare with
         return
-    if need > avail:
-        raise ProblemError("horizon", f"{T} steps need about {need / 2**30:.3g} GiB for their per-step gains and "
-                                f"moments ({n} states, {p} inputs); {avail / 2**30:.3g} GiB are free")
+    if need > total:
+        raise ProblemError("horizon", f"{T} steps need at least {need / 2**30:.3g} GiB for their per-step gains "
+                                f"({n} states, {p} inputs); this machine has {total / 2**30:.3g} GiB")
 
 
 def save_lds_file(path: str, **arrays) -> None:
