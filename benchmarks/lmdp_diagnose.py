@@ -25,31 +25,29 @@ def main(argv=None) -> None:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    import nmdp_torch.trainers.candidates as C
     from nmdp_torch import config
     from nmdp_torch.trainers import build_trainer
     config.register()
     GlobalHydra.instance().clear()
     conf = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
     with initialize_config_dir(config_dir=conf, version_base=None):
-        cfg = compose("train", overrides=["progress=false", *overrides])
+        # a short final evaluation: the diagnosis is the per-iteration lines
+        cfg = compose("train", overrides=["progress=false", f"algo.iterations={iters}", "algo.eval_rollouts=16",
+                                          *overrides])
     tr = build_trainer(cfg, tempfile.mkdtemp(prefix="lmdp_diagnose_"))
-    orig, last = C.sample_candidate_trajectories, {}
-
-    def recording(*a, **k):
-        last["t"] = orig(*a, **k)
-        return last["t"]
-    C.sample_candidate_trajectories = recording
     nq = tr.problem.nq
-    for it in range(iters):
-        t0 = time.perf_counter()
-        info = tr.train_step(it)
+    clock = {"t": time.perf_counter()}
+
+    def line(tr, iteration, info):       # after every iteration of fit()
         v0 = float(tr.critic.values(tr.problem.start[None])[0])
-        s = last["t"].states
-        print(f"it {it + 1:3d} J {info['objective']:8.3f} v(x0) {v0:8.2f} td {info.get('critic_td_loss', float('nan')):9.3g} "
+        s = tr.last_states
+        print(f"it {iteration:3d} J {info['objective']:8.3f} v(x0) {v0:8.2f} td {info.get('critic_td_loss', float('nan')):9.3g} "
               f"grad {info['grad_norm']:9.3g} step_kl {info['step_kl']:8.2g} kl/step {info['kl_per_step']:8.3g} "
               f"q/step {info['state_cost_per_step']:6.3f} max|qvel| {float(s[..., nq:].abs().max()):8.3g} "
-              f"at_rest {int((s[:, 1:].abs().sum(-1) == 0).sum())} {time.perf_counter() - t0:5.1f}s", flush=True)
+              f"at_rest {int((s[:, 1:].abs().sum(-1) == 0).sum())} {time.perf_counter() - clock['t']:5.1f}s", flush=True)
+        clock["t"] = time.perf_counter()
+
+    tr.fit(line)                         # the training loop train.py runs
 
 
 if __name__ == "__main__":

@@ -84,34 +84,27 @@ def evaluate(trainer, policy, num: int, seed: int, horizon: int | None) -> dict:
 def run_seed(task: str, seed: int, iterations: int, overrides, eval_rollouts: int, eval_horizon: int | None,
              save_dir: str | None = None) -> dict:
     torch.set_num_threads(1)
-    trainer = build(task, seed, iterations, overrides)
-    import nmdp_torch.trainers.candidates as C
-    orig, last = C.sample_candidate_trajectories, {}
-
-    def recording(*args, **kw):          # the iteration's rollouts, for the upright fraction
-        last["traj"] = orig(*args, **kw)
-        return last["traj"]
-    C.sample_candidate_trajectories = recording
+    # the trainer's own final evaluation (metrics.json) uses as many rollouts as ours below
+    trainer = build(task, seed, iterations, [f"algo.eval_rollouts={eval_rollouts}", *overrides])
     curve, t0 = [], time.perf_counter()
-    error = None
+    error, metrics = None, None
+
+    def record(tr, iteration, s):        # after every iteration of fit(): the curve, from its rollouts
+        st = tr.last_states[:, :-1][tr.last_active]
+        curve.append({"iteration": iteration, "objective": s["objective"], "kl_per_step": s["kl_per_step"],
+                      "state_cost_per_step": s["state_cost_per_step"], "critic_td_loss": s.get("critic_td_loss"),
+                      "step_kl": s["step_kl"], "upright_fraction": float(upright(task, st).double().mean()),
+                      "seconds": time.perf_counter() - t0})
+        print(f"seed {seed} it {iteration:4d} J {s['objective']:9.3f} kl/step {s['kl_per_step']:.3g} "
+              f"td {s.get('critic_td_loss', math.nan):.3g} up {curve[-1]['upright_fraction']:.3f} "
+              f"{curve[-1]['seconds']:.0f}s", flush=True)
+
     try:
-        for it in range(iterations):
-            s = trainer.train_step(it)
-            trainer.iteration = it + 1
-            st = last["traj"].states[:, :-1][last["traj"].active]
-            curve.append({"iteration": it + 1, "objective": s["objective"], "kl_per_step": s["kl_per_step"],
-                          "state_cost_per_step": s["state_cost_per_step"], "critic_td_loss": s.get("critic_td_loss"),
-                          "step_kl": s["step_kl"], "upright_fraction": float(upright(task, st).double().mean()),
-                          "seconds": time.perf_counter() - t0})
-            print(f"seed {seed} it {it + 1:4d} J {s['objective']:9.3f} kl/step {s['kl_per_step']:.3g} "
-                  f"td {s.get('critic_td_loss', math.nan):.3g} up {curve[-1]['upright_fraction']:.3f} "
-                  f"{curve[-1]['seconds']:.0f}s", flush=True)
+        metrics = trainer.fit(record)     # the training loop train.py runs
     except Exception as e:            # a diverged simulation: report where, keep the curve
         error = f"{type(e).__name__}: {e}"
         print(f"seed {seed}: stopped at iteration {len(curve) + 1}: {error}", flush=True)
-    finally:
-        C.sample_candidate_trajectories = orig
-    train_s = time.perf_counter() - t0
+    train_s = curve[-1]["seconds"] if curve else 0.0     # the iterations (not the final evaluation)
     trained = evaluate(trainer, trainer.policy, eval_rollouts, 10_000 + seed, eval_horizon) if error is None else None
     if save_dir:
         os.makedirs(save_dir, exist_ok=True)
@@ -119,6 +112,8 @@ def run_seed(task: str, seed: int, iterations: int, overrides, eval_rollouts: in
                     "overrides": list(overrides)}, os.path.join(save_dir, f"{task}_seed{seed}.pt"))
     passive = evaluate(trainer, Passive(), eval_rollouts, 10_000 + seed, eval_horizon)
     return {"seed": seed, "iterations_done": len(curve), "error": error, "train_s": train_s,
+            "trainer_objective": None if metrics is None else {k: metrics.get(k) for k in
+                                                               ("objective", "objective_stderr")},
             "trained": trained, "passive": passive, "curve": curve}
 
 

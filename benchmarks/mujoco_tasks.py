@@ -79,19 +79,23 @@ def run_one(job: dict) -> dict:
 
     torch.set_num_threads(1)
     config.register()
+    # PPO's length is its env-step budget; the others run job["iterations"]
+    length = [] if job["algo"] == "ppo" else [f"algo.iterations={job['iterations']}"]
     with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base=None):
         cfg = compose("train", overrides=[f"problem={job['task']}", "progress=false", f"seed={job['seed']}",
-                                          *VARIANTS[job["algo"]], *job["extra"]])
-    trainer = build_trainer(cfg, os.path.join("/tmp", "mujoco_tasks", job["task"], job["algo"], str(job["seed"])))
-    iterations = trainer.total_iterations if job["algo"] == "ppo" else job["iterations"]
+                                          *VARIANTS[job["algo"]], *length, *job["extra"]])
+    run_dir = job.get("run_dir") or os.path.join("/tmp", "mujoco_tasks", job["task"], job["algo"], str(job["seed"]))
+    trainer = build_trainer(cfg, run_dir)
     costs, steps = [trainer.noiseless_cost], [0]
+
+    def record(tr, iteration, metrics):       # the learning curve, read after every iteration
+        costs.append(tr.noiseless_cost)
+        steps.append(tr.samples)
+
     t0 = time.perf_counter()
-    for it in range(iterations):
-        trainer.train_step(it)
-        costs.append(trainer.noiseless_cost)
-        steps.append(trainer.samples)
+    trainer.fit(record)                       # the training loop train.py runs
     ref = trainer.reference
-    job = {k: v for k, v in job.items() if k != "cache"}
+    job = {k: v for k, v in job.items() if k not in ("cache", "run_dir")}
     return {**job, "costs": costs, "env_steps": steps, "wall_s": time.perf_counter() - t0,
             "optimum": None if ref is None else float(ref["J_star"])}
 

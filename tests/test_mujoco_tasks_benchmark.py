@@ -27,3 +27,17 @@ def test_versus_ppo_reads_each_curve_at_the_same_budget():
         (200, 4, 6, False),          # ours: the last iteration within 200 steps is at 150 (cost 6)
         (400, 2.5, 2.0, True)]       # PPO's final budget; ours at 300 steps (the 450-step point is beyond it)
     assert m.cost_at_steps(ours, 149) == 9
+
+
+def test_a_benchmark_run_is_train_py_s_loop(tmp_path):
+    """run_one trains through Trainer.fit (a recording callback), not a loop of its own: the run
+    folder gets fit's metrics.json and checkpoint, and the curve has one point per iteration."""
+    import json
+    m = _bench()
+    job = {"task": "pendulum", "algo": "nmdp_reinforce", "seed": 0, "iterations": 3, "run_dir": str(tmp_path),
+           "extra": ["problem.horizon=20", "algo.num_rollouts=4", "algo.ls_rollouts=2"]}
+    out = m.run_one(job)
+    metrics = json.load(open(tmp_path / "metrics.json"))
+    assert metrics["iterations"] == 3 and (tmp_path / "checkpoint.pt").exists()
+    assert len(out["costs"]) == len(out["env_steps"]) == 4 and out["env_steps"][-1] == metrics["samples"]
+    assert out["costs"][-1] == metrics["noiseless_cost"] and "run_dir" not in out

@@ -130,6 +130,7 @@ class CandidateActorCriticTrainer(Trainer):
         self.optimizer = torch.optim.Adam(self.params, lr=a.lr) if self.optimizer_name == "adam" else None
         self.last_step_kl = math.inf
         self.env_steps = 0
+        self.last_states = self.last_active = None    # the last iteration's rollouts (B, L+1, n), (B, L)
 
     @property
     def optimum(self) -> float | None:
@@ -146,6 +147,8 @@ class CandidateActorCriticTrainer(Trainer):
             self.problem, self.policy, self.num_trajectories, a.horizon, f, self.scheme, self.M,
             generator(self.cfg.seed, "rollout", self.rank, iteration), burn_in=f.burn_in(a.burn_in))
         rollout_s = time.perf_counter() - t0
+        # the iteration's visited states, for callbacks (a benchmark's swing-up fraction)
+        self.last_states, self.last_active = traj.states, traj.active
         self.samples += traj.num_transitions
         self.env_steps += traj.num_transitions * self.M
         info = {"steps_per_second": traj.num_transitions * self.M / max(rollout_s, 1e-9)}
