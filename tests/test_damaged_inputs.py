@@ -239,3 +239,18 @@ def test_first_exit_rollouts_that_never_exit_are_warned_about(tmp_path):
     assert r.stderr.count("warning: for 10 iterations at most half of the rollouts reached a terminal") == 1
     r = run_cli("train.py", "algo.iterations=25", "hydra.run.dir=grid", cwd=str(tmp_path))
     assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
+
+
+def test_candidate_first_exit_rollouts_that_never_exit_are_warned_about(tmp_path, capsys):
+    """The same warning on a MuJoCo first-exit LMDP (the candidate actor-critic): 5-step rollouts
+    from the hanging cart-pole never reach the upright set, so the critic only sees truncated returns."""
+    from conftest import compose
+    from nmdp_torch.trainers import build_trainer
+    cfg = compose("problem=cartpole_lmdp", "formulation=fe", "algo.horizon=5", "algo.num_trajectories=4",
+                  "algo.iterations=12", "progress=false")
+    trainer = build_trainer(cfg, str(tmp_path))
+    for it in range(12):
+        assert trainer.train_step(it)["exit_fraction"] == 0.0
+    err = capsys.readouterr().err
+    assert err.count("warning: for 10 iterations at most half of the rollouts reached a terminal state within "
+                     "algo.horizon=5 steps") == 1, err

@@ -63,6 +63,28 @@ CONVERGED = 1e-14   # exact gradients: a step that lowers J by less than this (r
 TRUNCATION_PATIENCE = 10     # iterations of mostly unexited rollouts before the warning
 
 
+class TruncationWarning:
+    """Say once when most first-exit rollouts are cut at algo.horizon: the critic then fits
+    truncated returns, biased low by the unseen rest of the path, and the sampled gradient can
+    point uphill (measured on a table: a ring whose states stay put 10³–10⁶ steps went from
+    J = 1.2e9 to 3.2e11 with 0 of 64 rollouts exiting). Shared by the tabular and the candidate
+    actor-critic."""
+
+    def __init__(self, horizon: int, enabled: bool, hint: str = ""):
+        self.horizon, self.enabled, self.hint = horizon, enabled, hint
+        self.run, self.warned = 0, False
+
+    def update(self, exit_fraction: float) -> None:
+        # only when it persists: early rollouts of the passive policy are often cut short (the
+        # default grid's exit 20 % within 200 steps at first) and training fixes that itself
+        self.run = self.run + 1 if exit_fraction < 0.5 else 0
+        if self.run == TRUNCATION_PATIENCE and not self.warned and self.enabled:
+            self.warned = True
+            say(f"warning: for {TRUNCATION_PATIENCE} iterations at most half of the rollouts reached a terminal "
+                f"state within algo.horizon={self.horizon} steps ({exit_fraction:.0%} in the last): "
+                f"the critic sees truncated returns; raise algo.horizon" + (f" ({self.hint})" if self.hint else ""))
+
+
 class ActorCriticTrainer(Trainer):
     problems = TABULAR
     formulations = ("fe", "ihd", "ih")
@@ -100,7 +122,7 @@ class ActorCriticTrainer(Trainer):
         self.all_successors = self.problem.successors()
         self.last_step_kl = math.inf   # KL of the previous policy step (critic memory reuse)
         self._last_objective, self._last_objective_iteration = math.nan, -1
-        self._truncated_run, self._warned_truncated = 0, False   # first exit: rollouts cut at the horizon
+        self.truncation = TruncationWarning(int(cfg.algo.horizon), self.rank == 0, "or use critic=exact to check")
 
     def _solve_optimum(self):
         p = self.problem
@@ -135,20 +157,6 @@ class ActorCriticTrainer(Trainer):
         self.last_step_kl = step.info["step_kl"] = self.step_kl(step, before)
         return {**scalars, **step.info}
 
-    def _warn_if_truncated(self, exit_fraction: float) -> None:
-        """Say once when most first-exit rollouts are cut at algo.horizon: the critic then fits
-        truncated returns, biased low by the unseen rest of the path, and the sampled gradient can
-        point uphill (measured: a ring whose states stay put 10³–10⁶ steps went from J = 1.2e9 to
-        3.2e11 with 0 of 64 rollouts exiting)."""
-        # only when it persists: early rollouts of the passive policy are often cut short (the
-        # default grid's exit 20 % within 200 steps at first) and training fixes that itself
-        self._truncated_run = self._truncated_run + 1 if exit_fraction < 0.5 else 0
-        if self._truncated_run == TRUNCATION_PATIENCE and not self._warned_truncated and self.rank == 0:
-            self._warned_truncated = True
-            say(f"warning: for {TRUNCATION_PATIENCE} iterations at most half of the rollouts reached a terminal "
-                f"state within algo.horizon={int(self.cfg.algo.horizon)} steps ({exit_fraction:.0%} in the last): "
-                f"the critic sees truncated returns; raise algo.horizon (or use critic=exact to check)")
-
     def step_kl(self, step: GradientStep, before: torch.Tensor) -> float:
         """How far the policy just moved: the μ-averaged KL(Π_old ‖ Π_new) over visited states."""
         return mean_step_kl(self.policy, step.succ, step.mu, before)
@@ -173,7 +181,7 @@ class ActorCriticTrainer(Trainer):
             v = self.value_table()
             if self.formulation.first_exit:
                 info["exit_fraction"] = float(traj.exited.double().mean())
-                self._warn_if_truncated(info["exit_fraction"])
+                self.truncation.update(info["exit_fraction"])
         succ = self.problem.successors(visitation.states)
         grads = tabular_gradient(self.estimator, self.policy, self.problem, visitation, v,
                                  self.formulation, None, self.params, succ=succ)

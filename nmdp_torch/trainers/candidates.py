@@ -42,7 +42,7 @@ from ..problems.successors import Successors
 from ..rollouts.candidates import CandidateTrajectories, sample_candidate_trajectories
 from ..rollouts.certificate import candidate_path_costs, optimum_estimate
 from ..seeding import generator
-from .actor_critic import mean_step_kl, trust_region_step
+from .actor_critic import TruncationWarning, mean_step_kl, trust_region_step
 from .base import Trainer
 
 
@@ -131,6 +131,7 @@ class CandidateActorCriticTrainer(Trainer):
         self.last_step_kl = math.inf
         self.env_steps = 0
         self.last_states = self.last_active = None    # the last iteration's rollouts (B, L+1, n), (B, L)
+        self.truncation = TruncationWarning(int(a.horizon), self.rank == 0)
 
     @property
     def optimum(self) -> float | None:
@@ -179,6 +180,8 @@ class CandidateActorCriticTrainer(Trainer):
             self.optimizer.step()
         self.last_step_kl = info["step_kl"] = mean_step_kl(self.policy, sub, mu_sub, before)
         info.update(self.batch_scalars(traj))
+        if f.first_exit:
+            self.truncation.update(info["exit_fraction"])
         return info
 
     def trust_region(self, iteration: int) -> float | None:
