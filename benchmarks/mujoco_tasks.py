@@ -11,6 +11,7 @@ per task, the best finite-horizon algorithm against PPO at PPO's env steps.
     python benchmarks/mujoco_tasks.py --quick                          # smoke run
     python benchmarks/mujoco_tasks.py --tasks cartpole --iterations 60 --seeds 2 --algos nmdp_reinforce ppo
     python benchmarks/mujoco_tasks.py --tanh --tasks pendulum cartpole # the tanh actuator study
+    python benchmarks/mujoco_tasks.py --merge mujoco_tasks_grid mujoco_tasks_vs_ppo --name all  # one report
 
 Writes benchmarks/results/mujoco_tasks[_tanh].json and .png, prints the table.
 """
@@ -181,6 +182,32 @@ def plot(runs, path):
     plt.close(fig)
 
 
+def merge(paths: list[str], name: str, budgets) -> None:
+    """One report (table, versus_ppo, curves) from the runs of several result files; a run that
+    appears in more than one (same task, algorithm, seed, iterations and overrides) counts once."""
+    import json
+    runs, seen, sources = [], set(), []
+    for path in paths:
+        if not os.path.isfile(path):
+            path = os.path.join(ROOT, "benchmarks", "results", f"{path}.json")
+        with open(path) as f:
+            data = json.load(f)
+        sources.append(os.path.relpath(path, ROOT) if path.startswith(ROOT) else path)
+        for r in data["runs"]:
+            key = (r["task"], r["algo"], r["seed"], r["iterations"], tuple(r["extra"]))
+            if key not in seen:
+                seen.add(key)
+                runs.append(r)
+    rows, vs = summarise(runs), versus_ppo(runs, budgets)
+    print(table(rows, ["task", "algo", "seeds", "iterations", "env_steps", "final_median", "ratio_median",
+                       "ratio_best", "reached_1.10", "steps_to_1.10"]))
+    if vs:
+        print(table(vs, ["task", "seed", "env_steps", "ppo", "best_ours", "best_algo", "ours_lower"]))
+    path = write_results(name, {"merged_from": sources, "rows": rows, "versus_ppo": vs, "runs": runs})
+    plot(runs, path[:-5] + ".png")
+    print(f"wrote {path} and {path[:-5]}.png")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", nargs="+", default=["cartpole", "acrobot"])
@@ -202,7 +229,12 @@ def main(argv=None):
     ap.add_argument("--cached-only", action="store_true",
                     help="report only the runs already in --cache; list the missing cells")
     ap.add_argument("--seed-list", type=int, nargs="+", default=None, help="these seeds instead of 0..seeds-1")
+    ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                    help="no training: report the runs of these result files together (grids whose tasks "
+                         "need different PPO budgets), written as --name")
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, args.name or "mujoco_tasks_merged", args.ppo_budgets)
     extra = list(args.extra)
     algos = args.algos
     if args.tanh:

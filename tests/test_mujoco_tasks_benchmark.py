@@ -41,3 +41,17 @@ def test_a_benchmark_run_is_train_py_s_loop(tmp_path):
     assert metrics["iterations"] == 3 and (tmp_path / "checkpoint.pt").exists()
     assert len(out["costs"]) == len(out["env_steps"]) == 4 and out["env_steps"][-1] == metrics["samples"]
     assert out["costs"][-1] == metrics["noiseless_cost"] and "run_dir" not in out
+
+
+def test_merge_reports_runs_of_several_files_once(tmp_path):
+    import json
+    m = _bench()
+    a = {**run("gauss_newton", 0, [0, 100], [9, 1.5]), "iterations": 1, "extra": [], "wall_s": 1.0}
+    b = {**run("ppo", 0, [0, 50, 100], [9, 3, 2]), "iterations": 1, "extra": ["algo.env_steps=100"], "wall_s": 1.0}
+    for name, runs in (("one", [a]), ("two", [a, b])):          # a is in both files
+        (tmp_path / f"{name}.json").write_text(json.dumps({"runs": runs}))
+    m.merge([str(tmp_path / "one.json"), str(tmp_path / "two.json")], str(tmp_path / "merged"), budgets=[50])
+    out = json.load(open(tmp_path / "merged.json"))
+    assert len(out["runs"]) == 2 and [r["seeds"] for r in out["rows"]] == [1, 1]
+    assert [(r["env_steps"], r["ours_lower"]) for r in out["versus_ppo"]] == [(50, False), (100, True)]
+    assert (tmp_path / "merged.png").exists()
