@@ -254,3 +254,26 @@ def test_candidate_first_exit_rollouts_that_never_exit_are_warned_about(tmp_path
     err = capsys.readouterr().err
     assert err.count("warning: for 10 iterations at most half of the rollouts reached a terminal state within "
                      "algo.horizon=5 steps") == 1, err
+
+
+def test_a_diverging_step_is_one_line_not_a_page_of_mujoco_warnings(capfd):
+    """MuJoCo prints a warning per diverging row (65 lines before the error on a cheetah batch)
+    and resets the row, or zeroes a huge input, silently otherwise. The step collects its warnings:
+    the error is one line naming MuJoCo's first, nothing is printed, and MuJoCo's handler is restored."""
+    import mujoco
+    import numpy as np
+    from conftest import compose
+    from nmdp_torch.errors import SimulationError
+    from nmdp_torch.problems.mujoco_nmdp import build_mujoco_problem
+    p = build_mujoco_problem(compose("problem=cartpole").problem)
+    k = 64
+    out = np.empty((k, 1, p.nstate))
+    state = p.new_state(k)
+    state[:, p.iv:p.iv + p.nv] = 1e12                       # far beyond what the timestep can follow
+    with pytest.raises(SimulationError, match=r"reset a state to qpos0.*; MuJoCo: Nan, Inf or huge value"):
+        p.step_inplace(state, np.zeros((k, 1, p.m)), out)
+    with pytest.raises(SimulationError, match=r"zeroed an input.*MuJoCo: Nan, Inf or huge value in CTRL"):
+        p.step_inplace(p.new_state(k), np.full((k, 1, p.m), 1e12), out)
+    assert "WARNING" not in capfd.readouterr().out
+    assert mujoco.get_mju_user_warning() is None
+    p.step_inplace(p.new_state(k), np.zeros((k, 1, p.m)), out)      # a sane step still goes through

@@ -179,11 +179,49 @@ def _apart(points: torch.Tensor, values: torch.Tensor, sep: torch.Tensor, k: int
     return points[chosen]
 
 
-def diverged(what: str, speed: float) -> SimulationError:
-    """The one-line error for a diverged step (``what`` happened) from states with |qvel| ≤ speed."""
+def diverged(what: str, speed: float, mujoco_said: str | None = None) -> SimulationError:
+    """The one-line error for a diverged step (``what`` happened) from states with |qvel| ≤ speed;
+    ``mujoco_said``: MuJoCo's own first warning, if it gave one."""
+    said = f"; MuJoCo: {mujoco_said}" if mujoco_said else ""
     return SimulationError(f"problem.model: MuJoCo's integration diverged ({what}) from states with |qvel| up "
                            f"to {speed:.3g}: the noise or the policy drives the model to speeds its timestep "
-                           f"cannot follow (try a smaller problem.dt or less noise: problem.sigma / problem.sigma0)")
+                           f"cannot follow (try a smaller problem.dt or less noise: problem.sigma / problem.sigma0)"
+                           f"{said}")
+
+
+class MuJoCoWarnings:
+    """Collect MuJoCo's warnings while our code steps, instead of letting it print them.
+
+    MuJoCo prints every warning on its own line (one per diverging row of a batch: 65 lines before
+    the one-line error for a cart-pole batch at σ0 = 30) and appends it to MUJOCO_LOG.TXT in the
+    working directory. Inside ``with MuJoCoWarnings() as w:`` they are kept in ``w.messages`` (the
+    handler runs in MuJoCo's rollout threads too); the previous handler is restored on exit. A
+    divergence names the first in its error (:func:`diverged`); :meth:`say_new` says any other
+    kind of warning once per process."""
+
+    _said: set[str] = set()
+
+    def __enter__(self) -> "MuJoCoWarnings":
+        self.messages: list[str] = []
+        self._previous = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(self.messages.append)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        mujoco.set_mju_user_warning(self._previous)
+        return False
+
+    @property
+    def first(self) -> str | None:
+        return self.messages[0].strip() if self.messages else None
+
+    def say_new(self) -> None:
+        from ..logger import say
+        for msg in self.messages:
+            kind = msg.split(" Time =")[0].strip()       # the same warning at another time is not news
+            if kind not in MuJoCoWarnings._said:
+                MuJoCoWarnings._said.add(kind)
+                say(f"MuJoCo warning: {msg.strip()} (said once; later ones of this kind are not shown)")
 
 
 def _name(model, obj, i) -> str:
@@ -564,12 +602,19 @@ class MuJoCoNMDP:
         bad = mujoco.mjtWarning.mjWARN_BADQACC
         for d in self._data:
             d.warning[bad].number = 0
-        self._pool.rollout(self.models(k), self._data, state, ctrl, skip_checks=True, nstep=1,
-                           control_spec=_CTRL, initial_warmstart=None, state=out,
-                           sensordata=np.empty((k, 1, self.model.nsensordata)), chunk_size=None)
-        if any(d.warning[bad].number for d in self._data) or self._was_reset(state, ctrl, out):
-            # MuJoCo resets a diverged state to qpos0 and only warns: a wrong transition, never silent
-            raise diverged("it reset a state to qpos0", float(np.abs(state[:, self.iv:self.iv + self.nv]).max()))
+        with MuJoCoWarnings() as said:
+            self._pool.rollout(self.models(k), self._data, state, ctrl, skip_checks=True, nstep=1,
+                               control_spec=_CTRL, initial_warmstart=None, state=out,
+                               sensordata=np.empty((k, 1, self.model.nsensordata)), chunk_size=None)
+        unstable = [m for m in said.messages if "Nan, Inf or huge value" in m]
+        if unstable or any(d.warning[bad].number for d in self._data) or self._was_reset(state, ctrl, out):
+            # MuJoCo resets a diverged state to qpos0 (or zeroes a huge input) and only warns: a
+            # wrong transition, never silent
+            what = ("it zeroed an input beyond 1e10 or not finite" if unstable and " CTRL " in unstable[0]
+                    else "it reset a state to qpos0")
+            raise diverged(what, float(np.abs(state[:, self.iv:self.iv + self.nv]).max()),
+                           unstable[0].strip() if unstable else said.first)
+        said.say_new()
 
     def _was_reset(self, state: np.ndarray, ctrl: np.ndarray, out: np.ndarray) -> bool:
         """Rows whose successor is exactly one step from MuJoCo's reset state (qpos0, at rest, no
@@ -603,9 +648,11 @@ class MuJoCoNMDP:
         k, T, _ = u.shape
         state = self.new_state(k, qpos0, qvel0)
         out = np.empty((k, T, self.nstate))
-        self._pool.rollout(self.models(k), self._data, state, np.ascontiguousarray(u.numpy()),
-                           skip_checks=True, nstep=T, control_spec=_CTRL, initial_warmstart=None,
-                           state=out, sensordata=np.empty((k, T, self.model.nsensordata)), chunk_size=None)
+        with MuJoCoWarnings() as said:
+            self._pool.rollout(self.models(k), self._data, state, np.ascontiguousarray(u.numpy()),
+                               skip_checks=True, nstep=T, control_spec=_CTRL, initial_warmstart=None,
+                               state=out, sensordata=np.empty((k, T, self.model.nsensordata)), chunk_size=None)
+        said.say_new()
         s = torch.cat([torch.from_numpy(state).unsqueeze(1), torch.from_numpy(out)], 1)
         return s[..., self.iq:self.iv].contiguous(), s[..., self.iv:self.iv + self.nv].contiguous()
 
