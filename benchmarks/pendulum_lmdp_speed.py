@@ -81,8 +81,9 @@ if mode == "profile":
     trainer.critic.fit = timed("critic_fit", trainer.critic.fit)
     trainer.candidate_values = timed("critic_values_at_candidates", trainer.candidate_values)
     C.theorem8_gradient = timed("theorem8_gradient", C.theorem8_gradient)
-    C.natural_direction = timed("natural_cg", C.natural_direction)
-    C.trust_region_step = timed("trust_region", C.trust_region_step)
+    import nmdp_torch.trainers.actor_critic as AC     # the step both actor-critics take
+    AC.natural_direction = timed("natural_cg", AC.natural_direction)
+    AC.trust_region_step = timed("trust_region", AC.trust_region_step)
     trainer.train_step(0)                     # warm-up (the cold critic fit, allocations)
     T.clear()
     t0, c0 = time.perf_counter(), time.process_time()

@@ -100,7 +100,7 @@ def device_side_code() -> set:
             elif inspect.isclass(obj) and obj.__module__ == mod.__name__:
                 for v in vars(obj).values():
                     _codes(getattr(v, "fget", None) or getattr(v, "__func__", None) or v, out)
-    for fn in (ih_grad.theorem8_gradient, ih_grad.theorem8_weights, ih_grad._grad, ac.trust_region_step,
+    for fn in (ih_grad.theorem8_gradient, ih_grad.theorem8_weights, ih_grad._grad, ac.trust_region_step, ac.tilted_policy_step,
                TDCritic._v_features, TDCritic.values):
         _codes(fn, out)
     return out

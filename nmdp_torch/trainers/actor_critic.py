@@ -137,24 +137,23 @@ class ActorCriticTrainer(Trainer):
         if self.optimizer_name == "lbfgs":
             return {**scalars, **self.lbfgs_step(iteration)}
         step = self.policy_gradient(log_pi, iteration)          # rollouts -> critic -> gradient
-        with torch.no_grad():
-            before = self.policy.log_prob(step.succ)
-        if self.optimizer_name == "natural":
+        a = self.cfg.algo
+        if self.optimizer_name == "natural" and self.critic.exact:
+            # exact J: the natural step, line-searched on J itself
+            with torch.no_grad():
+                before = self.policy.log_prob(step.succ)
             direction, cg_iters = natural_direction(self.policy, step.succ, step.mu, step.grads, step.w)
-            step.info["cg_iterations"] = float(cg_iters)
-            if self.critic.exact:
-                eta, J_new = self.line_search(direction, step.grads, step.objective)
-                step.info.update(step_size=eta, relative_decrease=(step.objective - J_new) / max(abs(J_new), 1e-300))
-            else:
-                step.info["step_size"] = self.trust_region_step(direction, step, before, float(self.cfg.algo.lr),
-                                                                log_pi)
+            eta, J_new = self.line_search(direction, step.grads, step.objective)
+            step.info.update(cg_iterations=float(cg_iters), step_size=eta,
+                             relative_decrease=(step.objective - J_new) / max(abs(J_new), 1e-300),
+                             step_kl=self.step_kl(step, before))
         else:
-            for p, g in zip(self.params, step.grads):
-                p.grad = g
-            if self.cfg.algo.grad_clip:
-                torch.nn.utils.clip_grad_norm_(self.params, self.cfg.algo.grad_clip)
-            self.optimizer.step()
-        self.last_step_kl = step.info["step_kl"] = self.step_kl(step, before)
+            # the step the candidate actor-critic takes too, guarded against traps the exact J shows
+            refuse = self.trap_guard(log_pi) if self.optimizer_name == "natural" else None
+            step.info.update(tilted_policy_step(self.policy, self.params, step.succ, step.mu, step.grads,
+                                                optimizer=self.optimizer, lr=float(a.lr), max_kl=a.max_kl,
+                                                w=step.w, refuse=refuse, grad_clip=a.grad_clip))
+        self.last_step_kl = step.info["step_kl"]
         return {**scalars, **step.info}
 
     def step_kl(self, step: GradientStep, before: torch.Tensor) -> float:
@@ -228,11 +227,6 @@ class ActorCriticTrainer(Trainer):
         with torch.no_grad():
             for p, d in zip(self.params, direction):
                 p.sub_(eta * d)
-
-    def trust_region_step(self, direction: list[torch.Tensor], step: GradientStep, before: torch.Tensor,
-                          eta: float, log_pi: torch.Tensor) -> float:
-        return trust_region_step(self.params, direction, eta, self.cfg.algo.max_kl,
-                                 lambda: self.step_kl(step, before), refuse=self.trap_guard(log_pi))
 
     def trap_guard(self, log_pi: torch.Tensor):
         """A check that refuses steps into traps (None if both guards are off).
@@ -414,6 +408,37 @@ def mean_step_kl(policy, succ: Successors, mu: torch.Tensor, before: torch.Tenso
         after = policy.log_prob(succ)
     weights = mu / mu.sum()
     return distributed.all_reduce_mean_scalar(float(weights @ succ.expect(torch.exp(before), before - after)))
+
+
+def tilted_policy_step(policy, params: list[torch.Tensor], succ: Successors, mu: torch.Tensor,
+                       grads: list[torch.Tensor], *, optimizer=None, lr: float, max_kl: float | None,
+                       w: torch.Tensor | None = None, refuse=None, grad_clip: float | None = None,
+                       **cg) -> dict[str, float]:
+    """The policy step of both actor-critics (tables and MuJoCo candidates) from a sampled
+    gradient ``grads``, over the visited states' successors ``succ`` weighted by ``mu``.
+
+    ``optimizer=None``: the natural direction d = F⁻¹ g (the table closed form −w given ``w``, else
+    conjugate gradients with Fisher-vector products; ``cg``: their max_iter, damping), then
+    θ ← θ − η d with η = ``lr`` halved until the step's mean KL is at most ``max_kl`` and
+    ``refuse()`` (a trap check, if given) has no objection (:func:`trust_region_step`).
+    Otherwise the optimizer's step on g (gradient norm clipped to ``grad_clip`` if set).
+    Returns the step's cg_iterations, step_size and step_kl (μ-averaged KL(Π_old ‖ Π_new))."""
+    with torch.no_grad():
+        before = policy.log_prob(succ)
+    info: dict[str, float] = {}
+    if optimizer is None:
+        direction, cg_iters = natural_direction(policy, succ, mu, grads, w, **cg)
+        info["cg_iterations"] = float(cg_iters)
+        info["step_size"] = trust_region_step(params, direction, lr, max_kl,
+                                              lambda: mean_step_kl(policy, succ, mu, before), refuse=refuse)
+    else:
+        for p, g in zip(params, grads):
+            p.grad = g
+        if grad_clip:
+            torch.nn.utils.clip_grad_norm_(params, grad_clip)
+        optimizer.step()
+    info["step_kl"] = mean_step_kl(policy, succ, mu, before)
+    return info
 
 
 def trust_region_step(params: list[torch.Tensor], direction: list[torch.Tensor], eta: float,

@@ -35,14 +35,13 @@ from ..formulation import Formulation
 from ..logger import say
 from ..exact import pendulum_lmdp as ground_truth
 from ..gradients.infinite_horizon import theorem8_gradient
-from ..gradients.natural import natural_direction
 from ..policies import build_continuous_policy
 from ..problems.mujoco_lmdp import build_continuous_lmdp
 from ..problems.successors import Successors
 from ..rollouts.candidates import CandidateTrajectories, sample_candidate_trajectories
 from ..rollouts.certificate import candidate_path_costs, optimum_estimate
 from ..seeding import generator
-from .actor_critic import TruncationWarning, mean_step_kl, trust_region_step
+from .actor_critic import TruncationWarning, tilted_policy_step
 from .base import Trainer
 
 
@@ -164,21 +163,15 @@ class CandidateActorCriticTrainer(Trainer):
         distributed.all_reduce_mean(grads)
         info["grad_norm"] = math.sqrt(sum(float((g * g).sum()) for g in grads))
 
+        # the step (the tabular actor-critic's too): natural inside the KL trust region, or Adam;
+        # the Fisher and the KL over a subsample of the visited states
         sub, mu_sub = self.fisher_subsample(succ, mu, iteration)
-        with torch.no_grad():
-            before = self.policy.log_prob(sub)
         if self.optimizer_name == "natural":
-            direction, cg_iters = natural_direction(self.policy, sub, mu_sub, grads, max_iter=a.cg_iterations,
-                                                    damping=a.cg_damping)
-            info["cg_iterations"] = float(cg_iters)
-            info["max_kl"] = max_kl = self.trust_region(iteration)
-            info["step_size"] = trust_region_step(self.params, direction, float(a.lr), max_kl,
-                                                  lambda: mean_step_kl(self.policy, sub, mu_sub, before))
-        else:
-            for p, g in zip(self.params, grads):
-                p.grad = g
-            self.optimizer.step()
-        self.last_step_kl = info["step_kl"] = mean_step_kl(self.policy, sub, mu_sub, before)
+            info["max_kl"] = self.trust_region(iteration)
+        info.update(tilted_policy_step(self.policy, self.params, sub, mu_sub, grads, optimizer=self.optimizer,
+                                       lr=float(a.lr), max_kl=info.get("max_kl"),
+                                       max_iter=a.cg_iterations, damping=a.cg_damping))
+        self.last_step_kl = info["step_kl"]
         info.update(self.batch_scalars(traj))
         if f.first_exit:
             self.truncation.update(info["exit_fraction"])
