@@ -107,12 +107,15 @@ def first(xs, level):
 
 def summarise(runs: list[dict]) -> list[dict]:
     rows = []
-    keys = sorted({(r["task"], r["algo"]) for r in runs}, key=lambda k: (k[0], list(VARIANTS).index(k[1])))
-    for task, algo in keys:
-        rs = [r for r in runs if r["task"] == task and r["algo"] == algo]
+    # one row per task, algorithm and overrides (a screen of settings merged into one file)
+    keys = sorted({(r["task"], r["algo"], tuple(r["extra"])) for r in runs},
+                  key=lambda k: (k[0], list(VARIANTS).index(k[1]), k[2]))
+    for task, algo, extra in keys:
+        rs = [r for r in runs if r["task"] == task and r["algo"] == algo and tuple(r["extra"]) == extra]
         J = rs[0]["optimum"]
         finals = sorted(r["costs"][-1] for r in rs)
-        row = {"task": task, "algo": algo, "seeds": len(rs), "iterations": len(rs[0]["costs"]) - 1,
+        row = {"task": task, "algo": algo, "extra": " ".join(extra), "seeds": len(rs),
+               "iterations": len(rs[0]["costs"]) - 1,
                "env_steps": rs[0]["env_steps"][-1], "final_median": finals[len(finals) // 2],
                "final_best": finals[0], "reference": J}
         if J:
@@ -182,9 +185,10 @@ def plot(runs, path):
     plt.close(fig)
 
 
-def merge(paths: list[str], name: str, budgets) -> None:
-    """One report (table, versus_ppo, curves) from the runs of several result files; a run that
-    appears in more than one (same task, algorithm, seed, iterations and overrides) counts once."""
+def merge(paths: list[str], name: str, budgets, tasks=None) -> None:
+    """One report (table, versus_ppo, curves) from the runs of several result files (of ``tasks``
+    only, if given); a run that appears in more than one (same task, algorithm, seed, iterations
+    and overrides) counts once."""
     import json
     runs, seen, sources = [], set(), []
     for path in paths:
@@ -195,11 +199,11 @@ def merge(paths: list[str], name: str, budgets) -> None:
         sources.append(os.path.relpath(path, ROOT) if path.startswith(ROOT) else path)
         for r in data["runs"]:
             key = (r["task"], r["algo"], r["seed"], r["iterations"], tuple(r["extra"]))
-            if key not in seen:
+            if key not in seen and (not tasks or r["task"] in tasks):
                 seen.add(key)
                 runs.append(r)
     rows, vs = summarise(runs), versus_ppo(runs, budgets)
-    print(table(rows, ["task", "algo", "seeds", "iterations", "env_steps", "final_median", "ratio_median",
+    print(table(rows, ["task", "algo", "extra", "seeds", "env_steps", "final_median", "ratio_median",
                        "ratio_best", "reached_1.10", "steps_to_1.10"]))
     if vs:
         print(table(vs, ["task", "seed", "env_steps", "ppo", "best_ours", "best_algo", "ours_lower"]))
@@ -210,7 +214,7 @@ def merge(paths: list[str], name: str, budgets) -> None:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--tasks", nargs="+", default=["cartpole", "acrobot"])
+    ap.add_argument("--tasks", nargs="+", default=None, help="default: cartpole acrobot (--merge: every task)")
     ap.add_argument("--algos", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=200)
@@ -234,7 +238,8 @@ def main(argv=None):
                          "need different PPO budgets), written as --name")
     args = ap.parse_args(argv)
     if args.merge:
-        return merge(args.merge, args.name or "mujoco_tasks_merged", args.ppo_budgets)
+        return merge(args.merge, args.name or "mujoco_tasks_merged", args.ppo_budgets, args.tasks)
+    args.tasks = args.tasks or ["cartpole", "acrobot"]
     extra = list(args.extra)
     algos = args.algos
     if args.tanh:
