@@ -277,3 +277,26 @@ def test_a_diverging_step_is_one_line_not_a_page_of_mujoco_warnings(capfd):
     assert "WARNING" not in capfd.readouterr().out
     assert mujoco.get_mju_user_warning() is None
     p.step_inplace(p.new_state(k), np.zeros((k, 1, p.m)), out)      # a sane step still goes through
+
+
+@pytest.mark.parametrize("problem", ["cartpole_lmdp", "pendulum_lmdp", "grid"])
+@pytest.mark.parametrize("gamma", ["1.5", "1.0", "0.0", "-0.2"])
+def test_discounting_outside_the_unit_interval_is_refused_for_every_problem(problem, gamma):
+    """γ ∉ (0, 1) with formulation=ihd: one line before any work, on a table and on a continuous
+    LMDP alike (cartpole_lmdp trained with γ = 1.5 for minutes, J growing to 1e87)."""
+    from conftest import compose
+    from nmdp_torch.config.validate import validate
+    from nmdp_torch.errors import ConfigError
+    with pytest.raises(ConfigError, match=r"formulation.gamma=.*must lie in \(0, 1\)"):
+        validate(compose(f"problem={problem}", "formulation=ihd", f"formulation.gamma={gamma}"))
+    validate(compose(f"problem={problem}", "formulation=ihd", "formulation.gamma=0.9"))
+
+
+def test_a_non_finite_start_state_is_refused():
+    from conftest import compose
+    from nmdp_torch.errors import ConfigError
+    from nmdp_torch.problems.mujoco_nmdp import build_mujoco_problem
+    with pytest.raises(ConfigError, match=r"problem.init_qvel=\[inf, 0.0\]: every entry must be finite"):
+        build_mujoco_problem(compose("problem=acrobot", "problem.init_qvel=[inf,0]").problem)
+    with pytest.raises(ConfigError, match=r"problem.init_qpos=.*nan.*must be finite"):
+        build_mujoco_problem(compose("problem=acrobot", "problem.init_qpos=[nan,0]").problem)

@@ -71,7 +71,7 @@ RANGES: dict[str, Range] = {
     "problem.u_max": gt(0), "problem.alpha0": ANY, "problem.omega0": ANY, "problem.nthread": ge(0),
     "problem.terminal_angle": gt(0), "problem.terminal_speed": gt(0), "problem.omega_scale": gt(0),
     "problem.vel_scale": gt(0),
-    # formulation (γ is checked where it is used: IHD only, by the problem)
+    # formulation (γ is checked with the formulation's name: IHD only, see _combinations)
     "formulation.gamma": ANY,
     # policy
     "policy.init": ANY, "policy.hidden": COUNT, "policy.n_alpha": ge(2), "policy.n_omega": ge(2),
@@ -155,6 +155,11 @@ def _combinations(cfg: DictConfig) -> None:
         if p.cost_low > p.cost_high:
             raise ConfigError(f"problem.cost_low={p.cost_low} must be <= problem.cost_high={p.cost_high}")
     a, f = cfg.get("algo"), cfg.get("formulation")
+    if f is not None and str(getattr(f.get("name"), "value", f.get("name"))) == "ihd" \
+            and not (f.get("gamma") is not None and 0.0 < float(f.gamma) < 1.0):
+        # on any problem (a continuous LMDP trained with γ = 1.5 for minutes, its J growing to 1e87)
+        raise ConfigError(f"formulation.gamma={f.get('gamma')}: must lie in (0, 1) for the discounted "
+                          f"formulation (formulation=ihd)")
     if a is not None and f is not None and str(getattr(f.get("name"), "value", f.get("name"))) == "ih" \
             and a.get("burn_in") is not None and a.get("horizon") is not None and a.burn_in >= a.horizon:
         raise ConfigError(f"algo.burn_in={a.burn_in} must be < algo.horizon={a.horizon}: average cost "

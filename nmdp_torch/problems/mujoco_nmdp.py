@@ -445,6 +445,8 @@ class MuJoCoNMDP:
         v = np.asarray(default if x is None else list(x), dtype=np.float64).reshape(-1)
         if v.shape != (size,):
             raise ConfigError(f"{what}: expected {size} values, got {v.size}")
+        if not np.isfinite(v).all():
+            raise ConfigError(f"{what}={v.tolist()}: every entry must be finite")
         return torch.tensor(v, dtype=D)
 
     def _hinge_mask(self) -> torch.Tensor:
