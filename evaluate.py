@@ -22,4 +22,9 @@ def main(cfg):
 
 
 if __name__ == "__main__":
+    import sys
+
+    from nmdp_torch.cli import check_composes
+
+    check_composes(sys.argv, "evaluate")   # a config Hydra cannot compose: one line, exit status 2
     main()

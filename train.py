@@ -27,7 +27,8 @@ def main(cfg):
 if __name__ == "__main__":
     import sys
 
-    from nmdp_torch.cli import resume_argv
+    from nmdp_torch.cli import check_composes, resume_argv
 
     sys.argv = resume_argv(sys.argv)   # resume=CKPT: compose the checkpoint's run, not the default
+    check_composes(sys.argv, "train")  # a config Hydra cannot compose: one line, exit status 2
     main()

@@ -75,6 +75,57 @@ def _key(override: str) -> str:
     return override.split("=", 1)[0].lstrip("+~")
 
 
+def check_composes(argv: list[str], config_name: str) -> None:
+    """Compose the command's config once before Hydra does, so that one Hydra cannot compose (an
+    unknown key, a value of the wrong type, an option that does not exist, a problem config whose
+    algo settings the chosen algo lacks) ends in one line on stderr, exit status 2, instead of
+    Hydra's multi-line report. Flags (``--help``, ``--cfg``, ``-m``) are left to Hydra."""
+    if any(a.startswith("-") for a in argv[1:]):
+        return
+    overrides = [a for a in argv[1:] if "=" in a and not _key(a).startswith(("hydra.", "hydra/"))]
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    conf = os.path.join(os.path.dirname(os.path.abspath(argv[0])), "conf")
+    if not os.path.isdir(conf):
+        return
+    try:
+        with initialize_config_dir(config_dir=conf, version_base=None):
+            compose(config_name, overrides=overrides)
+    except Exception as e:      # Hydra's and OmegaConf's composition errors, whatever their class
+        print(f"error: {_one_line_composition_error(e, overrides, conf)}", file=sys.stderr)
+        sys.exit(2)
+    finally:
+        GlobalHydra.instance().clear()
+
+
+def _one_line_composition_error(e: BaseException, overrides: list[str], conf: str) -> str:
+    import re
+    lines = []
+    for err in (e, e.__cause__):
+        if err is None:
+            continue
+        text = str(err).split("Config search path:")[0]
+        options = re.search(r"Available options in '(\w+)':(.*)", text, re.S)
+        if options:          # a missing option: name the ones there are, on the same line
+            text = text[:options.start()] + f"options: {', '.join(options.group(2).split())}"
+        for ln in text.splitlines():
+            ln = ln.strip()
+            ln = ln.rstrip(":")
+            if ln and "HYDRA_FULL_ERROR" not in ln and ln not in lines and not ln.startswith("object_type="):
+                lines.append(ln)
+    msg = "; ".join(lines) or type(e).__name__
+    # a problem config's algo settings (float32 for pendulum_lmdp) belong to its own algorithm
+    m = re.search(r"In 'problem/(\w+)'.*Key '(\w+)' not in '(\w+)'", msg)
+    if m:
+        default = re.search(r"override /algo:\s*(\w+)", open(os.path.join(conf, "problem", f"{m.group(1)}.yaml")).read()) \
+            if os.path.isfile(os.path.join(conf, "problem", f"{m.group(1)}.yaml")) else None
+        chosen = [o.split("=", 1)[1] for o in overrides if _key(o) == "algo"]
+        if default:
+            msg = (f"problem={m.group(1)} sets algo.{m.group(2)} for its own algorithm algo={default.group(1)}, "
+                   f"which algo={chosen[-1] if chosen else '...'} does not have ({msg})")
+    return msg
+
+
 def resume_argv(argv: list[str]) -> list[str]:
     """``train.py resume=CKPT [overrides]`` → the checkpoint's own overrides, then the command's.
 

@@ -135,6 +135,26 @@ def test_bad_gamma_and_missing_file_are_one_line(cli, tmp_path):
     assert "not found" in line
 
 
+@pytest.mark.parametrize("overrides, says", [
+    (["algo.lr_typo=1"], "Could not override 'algo.lr_typo'"),                # a key no schema has
+    (["problem.width=wide"], "'wide' of type 'str' could not be converted to Integer"),
+    (["problem=nope"], "Could not find 'problem/nope'; options: acrobot, acrobot_lmdp"),
+    # a problem config's own algo settings under another algorithm
+    (["problem=pendulum_lmdp", "algo=gauss_newton"],
+     "problem=pendulum_lmdp sets algo.network_dtype for its own algorithm algo=candidate_actor_critic, "
+     "which algo=gauss_newton does not have"),
+])
+def test_a_config_hydra_cannot_compose_is_one_line(cli, tmp_path, overrides, says):
+    line = _one_line_error(cli("train.py", *overrides))
+    assert says in line, line
+    assert not (tmp_path / "outputs").exists()
+
+
+def test_evaluate_config_errors_are_one_line(cli, tmp_path):
+    line = _one_line_error(cli("evaluate.py", "checkpoint=x.pt", "num_rollouts=many"))
+    assert "could not be converted to Integer" in line
+
+
 def test_bad_override_fails_before_any_work(cli, tmp_path):
     r = cli("train.py", "problem.width=wide")
     assert r.returncode != 0 and "could not be converted to Integer" in r.stderr
