@@ -14,7 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 from . import config, distributed
 from .checkpoint import load_checkpoint, write_json
 from .config.validate import GROUPS, validate
-from .errors import NonFiniteError, UserError
+from .errors import NonFiniteError, StateMismatchError, UserError
 from .exact.evaluation import NumericalError
 from .logger import say
 from .seeding import seed_everything
@@ -217,7 +217,18 @@ def run_train(cfg: DictConfig) -> dict:
         trainer.overrides = overrides
         if ckpt is not None:
             trainer.check_resumable(ckpt)
-            trainer.restore(ckpt)
+            try:
+                trainer.restore(ckpt)
+            except StateMismatchError as e:
+                # the command's own settings changed what the state's shapes depend on
+                changed = [o for o in overrides if o not in ckpt.get("overrides", [])
+                           and not _key(o).startswith(("algo.iterations", "algo.env_steps"))]
+                if not changed:
+                    raise
+                raise UserError(f"resume with {' '.join(changed)}: the checkpoint's state does not fit the "
+                                f"trainer these settings build ({e.detail}); a resumed run keeps the settings its "
+                                f"state was built with (the model, the policy's size): drop the ones that "
+                                f"change it") from None
             trainer.resumed_from = str(cfg.resume)
         if distributed.is_main():
             say(f"run dir: {run_dir}")

@@ -29,6 +29,14 @@ class ConfigError(UserError):
     """A config value that is well-typed but out of range, or a combination that makes no sense."""
 
 
+class StateMismatchError(UserError):
+    """A checkpoint's state does not fit the trainer built for it; ``detail`` says where."""
+
+    def __init__(self, message: str, detail: str = ""):
+        super().__init__(message)
+        self.detail = detail
+
+
 class DeviceUnavailableError(UserError):
     """A device the trainer could use but this machine does not have (device=cuda without a
     visible GPU): the input is fine, the machine is not, hence its own exit status."""

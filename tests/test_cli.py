@@ -381,3 +381,14 @@ def test_done_line_prints_what_is_known(tmp_path, capsys):
         report(trainer, trainer.fit())
         done = next(ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("done:"))
         assert "None" not in done and "objective=" in done and expect in done, done
+
+
+def test_resume_with_a_setting_that_changes_the_state_names_that_setting(cli, tmp_path):
+    """Resuming with an override that changes the state's shapes (here the grid's size) names the
+    override, instead of calling the checkpoint damaged."""
+    r = cli("train.py", "algo.iterations=2", "problem.height=4", "problem.width=4", "hydra.run.dir=first")
+    assert r.returncode == 0, r.stderr
+    line = _one_line_error(cli("train.py", "resume=first/checkpoint.pt", "algo.iterations=3", "problem.width=5",
+                               "hydra.run.dir=second"))
+    assert line.startswith("error: resume with problem.width=5: the checkpoint's state does not fit"), line
+    assert "damaged" not in line

@@ -36,7 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .. import distributed
 from ..checkpoint import save_checkpoint, write_json
-from ..errors import ConfigError, DeviceUnavailableError, NonFiniteError, UserError
+from ..errors import ConfigError, DeviceUnavailableError, NonFiniteError, StateMismatchError, UserError
 from ..logger import RunLogger, say
 
 
@@ -154,8 +154,9 @@ class Trainer:
             first = (str(e).strip().splitlines() or [type(e).__name__])[0].strip()
             if isinstance(e, RuntimeError) and "size mismatch" in str(e):
                 first = next(ln.strip() for ln in str(e).splitlines() if "size mismatch" in ln)
-            raise UserError(f"the checkpoint's state does not fit the trainer built from its own config "
-                            f"({type(e).__name__}: {first}); it is damaged or was edited") from None
+            detail = f"{type(e).__name__}: {first}"
+            raise StateMismatchError(f"the checkpoint's state does not fit the trainer built from its own config "
+                                     f"({detail}); it is damaged or was edited", detail) from None
         self.iteration = int(ckpt["iteration"])
         self.samples = int(ckpt["samples"])
         self.wall_time_s = float(ckpt["wall_time_s"])
