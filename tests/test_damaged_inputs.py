@@ -139,6 +139,18 @@ def test_a_user_function_misbehaving_mid_run_is_one_line():
         guard_user_function(lambda q, v, u: q.sum(-1).to(torch.complex128), "problem.cost")(q, v, u)
     with pytest.raises(UserError, match="bool tensor, got torch.float64"):
         guard_user_function(lambda q, v: q.sum(-1), "problem.terminal", boolean=True)(q, v)
+    def nan_at_one_state(q, v, u):
+        c = q.sum(-1).clone()
+        c[2, 5] = float("nan")
+        return c
+    q2 = q.clone()
+    q2[2, 5] = torch.tensor([0.25, -1.5], dtype=torch.float64)
+    # named with the state it came from, not later as a NaN loss of the trainer
+    with pytest.raises(UserError, match=r"problem.cost returned nan during the run at qpos=\[0.25, -1.5\], "
+                                        r"qvel=\[0.0, 0.0\], ctrl=\[0.0\]: it must be finite"):
+        guard_user_function(nan_at_one_state, "problem.cost")(q2, v, u)
+    with pytest.raises(UserError, match=r"problem.q returned -inf during the run at qpos=.*qvel=.*finite"):
+        guard_user_function(lambda q, v: q.sum(-1) - float("inf"), "problem.q")(q, v)
     out = guard_user_function(lambda q, v, u: q.sum(-1).long(), "problem.cost")(q, v, u)
     assert out.dtype is torch.float64
     w = torch.ones(2, dtype=torch.float64, requires_grad=True)    # trajectory optimisation differentiates

@@ -303,8 +303,9 @@ def _check_output(what: str, out, batch: tuple, boolean: bool) -> None:
 def guard_user_function(fn: Optional[Callable], what: str, boolean: bool = False) -> Optional[Callable]:
     """``fn`` wrapped so that what it does wrong mid-run is one line, not a traceback: an
     exception it raises, an output that is not a tensor of its inputs' batch shape, a complex
-    (or, for ``boolean``, non-bool) dtype. Integer outputs become float64; autograd passes
-    through (trajectory optimisation differentiates the cost)."""
+    (or, for ``boolean``, non-bool) dtype, a NaN or infinite value (named with the state it came
+    from). Integer outputs become float64; autograd passes through (trajectory optimisation
+    differentiates the cost)."""
     if fn is None:
         return None
 
@@ -318,6 +319,16 @@ def guard_user_function(fn: Optional[Callable], what: str, boolean: bool = False
             raise UserError(f"{what} failed during the run on a batch of shape {shape}: "
                             f"{type(e).__name__}: {e}".splitlines()[0]) from None
         _check_output(what, out, tuple(args[0].shape[:-1]), boolean)
+        if not boolean:
+            bad = ~torch.isfinite(out.detach())
+            try:
+                found = bool(bad.any())
+            except RuntimeError:    # under torch.func.vmap (trajopt's Hessians): no data-dependent check
+                found = False
+            if found:               # named here, not later as a NaN loss or objective
+                i = tuple(int(j) for j in bad.nonzero()[0])
+                at = ", ".join(f"{n}={[round(float(v), 6) for v in a[i]]}" for n, a in zip(("qpos", "qvel", "ctrl"), args))
+                raise UserError(f"{what} returned {float(out.detach()[i])} during the run at {at}: it must be finite")
         return out if boolean or out.dtype is D else out.to(D)
 
     guarded.__wrapped__ = fn
