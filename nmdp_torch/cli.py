@@ -32,7 +32,11 @@ def user_errors(run_dir: str | None = None):
     try:
         yield
     except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
+        # a run that stopped after writing a checkpoint (a cost failing mid-run, a model diverging in
+        # the final evaluation) keeps it: say where, on the same line
+        kept = os.path.join(run_dir, "checkpoint.pt") if run_dir else None
+        kept = f" (the run's last checkpoint is kept: {kept})" if kept and os.path.isfile(kept) else ""
+        print(f"error: {e}{kept}", file=sys.stderr)
         _remove_if_unused(run_dir)
         sys.exit(getattr(e, "exit_status", 2))
     except (NonFiniteError, NumericalError, distributed.OutOfSyncError) as e:

@@ -312,3 +312,22 @@ def test_a_non_finite_start_state_is_refused():
         build_mujoco_problem(compose("problem=acrobot", "problem.init_qvel=[inf,0]").problem)
     with pytest.raises(ConfigError, match=r"problem.init_qpos=.*nan.*must be finite"):
         build_mujoco_problem(compose("problem=acrobot", "problem.init_qpos=[nan,0]").problem)
+
+
+def test_a_run_stopped_after_a_checkpoint_says_the_checkpoint_is_kept(tmp_path):
+    """A cost that fails only late in the run (here after its 6th call, in the second iteration) ends
+    in one line that also says where the last checkpoint (iteration 1) is."""
+    (tmp_path / "costs.py").write_text(
+        "calls = [0]\n"
+        "def c(qpos, qvel, ctrl):\n"
+        "    calls[0] += 1\n"
+        "    if calls[0] > 6:\n"
+        "        raise ValueError('late failure')\n"
+        "    return (qpos ** 2).sum(-1)\n")
+    r = run_cli("train.py", "problem=mujoco", "problem.model=pendulum", "problem.cost=costs.py:c",
+                "problem.horizon=10", "algo.iterations=5", "algo.num_rollouts=8", "checkpoint_every=1", "progress=false",
+                "hydra.run.dir=run", cwd=str(tmp_path))
+    line = one_line(r)
+    assert "ValueError: late failure" in line, line
+    assert line.endswith(f"(the run's last checkpoint is kept: {tmp_path / 'run' / 'checkpoint.pt'})"), line
+    assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["iteration"] >= 1
