@@ -86,7 +86,8 @@ def check_composes(argv: list[str], config_name: str) -> None:
     Hydra's multi-line report. Flags (``--help``, ``--cfg``, ``-m``) are left to Hydra."""
     if any(a.startswith("-") for a in argv[1:]):
         return
-    overrides = [a for a in argv[1:] if "=" in a and not _key(a).startswith(("hydra.", "hydra/"))]
+    overrides = [a for a in argv[1:] if ("=" in a or a.startswith("~"))
+                 and not _key(a).startswith(("hydra.", "hydra/"))]
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     conf = os.path.join(os.path.dirname(os.path.abspath(argv[0])), "conf")
