@@ -220,11 +220,15 @@ def test_the_memory_cap_makes_large_allocations_fail_and_is_lifted():
     with MemoryError, the way SuperLU's does; outside it the limit is what it was."""
     import resource
     before = resource.getrlimit(resource.RLIMIT_AS)
+    with open("/proc/self/status") as f:
+        vm = next(int(line.split()[1]) for line in f if line.startswith("VmSize:")) * 1024
+    # more than the process's whole address space: no free chunk already mapped (a worker that ran
+    # other tests may hold hundreds of MB of them) can serve it; np.empty touches no page
     with linalg._memory_cap(0.0):
         with pytest.raises(MemoryError):
-            np.ones(3 * 10 ** 7)       # 240 MB, mapped afresh
+            np.empty(vm + 2 ** 28, dtype=np.uint8)
     assert resource.getrlimit(resource.RLIMIT_AS) == before
-    np.ones(3 * 10 ** 7)
+    np.ones(3 * 10 ** 7)       # 240 MB
 
 
 def _splu_out_of_memory(*a, **k):
