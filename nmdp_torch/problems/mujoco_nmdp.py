@@ -193,8 +193,8 @@ class MuJoCoWarnings:
     """Collect MuJoCo's warnings while our code steps, instead of letting it print them.
 
     MuJoCo prints every warning on its own line (one per diverging row of a batch: 65 lines before
-    the one-line error for a cart-pole batch at σ0 = 30) and appends it to MUJOCO_LOG.TXT in the
-    working directory. Inside ``with MuJoCoWarnings() as w:`` they are kept in ``w.messages`` (the
+    the one-line error for dm_control's cheetah as an LMDP at σ0 = 30) and appends it to
+    MUJOCO_LOG.TXT in the working directory. Inside ``with MuJoCoWarnings() as w:`` they are kept in ``w.messages`` (the
     handler runs in MuJoCo's rollout threads too); the previous handler is restored on exit. A
     divergence names the first in its error (:func:`diverged`); :meth:`say_new` says any other
     kind of warning once per process."""
