@@ -331,3 +331,10 @@ def test_a_run_stopped_after_a_checkpoint_says_the_checkpoint_is_kept(tmp_path):
     assert "ValueError: late failure" in line, line
     assert line.endswith(f"(the run's last checkpoint is kept: {tmp_path / 'run' / 'checkpoint.pt'})"), line
     assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["iteration"] >= 1
+
+
+def test_a_user_function_non_finite_at_the_start_state_names_the_state():
+    from nmdp_torch.problems.mujoco_nmdp import check_user_function
+    q, v, u = (torch.zeros(2, 3, k, dtype=torch.float64) for k in (2, 2, 1))
+    with pytest.raises(UserError, match=r"problem.cost returned nan at the start state at qpos=\[0.0, 0.0\]"):
+        check_user_function("problem.cost", lambda q, v, u: q.sum(-1) / 0.0 * 0.0, (q, v, u))

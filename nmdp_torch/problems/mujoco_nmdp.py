@@ -194,8 +194,9 @@ class MuJoCoWarnings:
 
     MuJoCo prints every warning on its own line (one per diverging row of a batch: 65 lines before
     the one-line error for dm_control's cheetah as an LMDP at σ0 = 30) and appends it to
-    MUJOCO_LOG.TXT in the working directory. Inside ``with MuJoCoWarnings() as w:`` they are kept in ``w.messages`` (the
-    handler runs in MuJoCo's rollout threads too); the previous handler is restored on exit. A
+    MUJOCO_LOG.TXT in the working directory. Inside ``with MuJoCoWarnings() as w:`` they are kept
+    in ``w.messages`` (the handler runs in MuJoCo's rollout threads too); the previous handler is
+    restored on exit. A
     divergence names the first in its error (:func:`diverged`); :meth:`say_new` says any other
     kind of warning once per process."""
 
@@ -283,8 +284,8 @@ def check_user_function(what: str, fn: Callable, args: tuple, boolean: bool = Fa
         raise UserError(f"{what}: modifies its input {', '.join(changed)} in place; compute on a copy "
                         f"(e.g. q = qpos.clone())")
     _check_output(what, out, (2, 3), boolean)
-    if not boolean and not torch.isfinite(out.to(D)).all():
-        raise UserError(f"{what}: returned non-finite values at the start state")
+    if not boolean:
+        _check_finite(what, out, args, "at the start state")
     return out
 
 
@@ -298,6 +299,19 @@ def _check_output(what: str, out, batch: tuple, boolean: bool) -> None:
         raise UserError(f"{what}: must return a bool tensor, got {out.dtype}")
     if not boolean and (out.is_complex() or out.dtype is torch.bool):
         raise UserError(f"{what}: must return real numbers, got {out.dtype}")
+
+
+def _check_finite(what: str, out: torch.Tensor, args: tuple, when: str) -> None:
+    """One line naming the first state at which a user function returned NaN or ±inf."""
+    bad = ~torch.isfinite(out.detach())
+    try:
+        found = bool(bad.any())
+    except RuntimeError:        # under torch.func.vmap (trajopt's Hessians): no data-dependent check
+        return
+    if found:
+        i = tuple(int(j) for j in bad.nonzero()[0])
+        at = ", ".join(f"{n}={[round(float(v), 6) for v in a[i]]}" for n, a in zip(("qpos", "qvel", "ctrl"), args))
+        raise UserError(f"{what} returned {float(out.detach()[i])} {when} at {at}: it must be finite")
 
 
 def guard_user_function(fn: Optional[Callable], what: str, boolean: bool = False) -> Optional[Callable]:
@@ -319,16 +333,8 @@ def guard_user_function(fn: Optional[Callable], what: str, boolean: bool = False
             raise UserError(f"{what} failed during the run on a batch of shape {shape}: "
                             f"{type(e).__name__}: {e}".splitlines()[0]) from None
         _check_output(what, out, tuple(args[0].shape[:-1]), boolean)
-        if not boolean:
-            bad = ~torch.isfinite(out.detach())
-            try:
-                found = bool(bad.any())
-            except RuntimeError:    # under torch.func.vmap (trajopt's Hessians): no data-dependent check
-                found = False
-            if found:               # named here, not later as a NaN loss or objective
-                i = tuple(int(j) for j in bad.nonzero()[0])
-                at = ", ".join(f"{n}={[round(float(v), 6) for v in a[i]]}" for n, a in zip(("qpos", "qvel", "ctrl"), args))
-                raise UserError(f"{what} returned {float(out.detach()[i])} during the run at {at}: it must be finite")
+        if not boolean:         # named here, not later as a NaN loss or objective
+            _check_finite(what, out, args, "during the run")
         return out if boolean or out.dtype is D else out.to(D)
 
     guarded.__wrapped__ = fn
