@@ -92,12 +92,14 @@ ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 ap.add_argument("--seeds", type=int, nargs=2, default=[0, 60], metavar=("FIRST", "END"))
 ap.add_argument("--dps", type=int, default=200, help="mpmath digits (50 do not resolve J ~ 1e100 systems)")
 ap.add_argument("--vi-tol", type=float, default=1e-15, help="value-iteration reference: stop at this step")
-ap.add_argument("--name", default="exact_fuzz")
+ap.add_argument("--name", default=None, help="results/NAME.json (default: exact_fuzz, or exact_fuzz_lazy_rings)")
 ap.add_argument("--lazy-rings", type=int, default=0, metavar="K",
                 help="instead: average cost on K lazy 60-state rings with 400-500-nat cost spikes (the "
                      "nearly splitting chains of docs/MATH.md §2a, the generator of "
                      "tests/test_exact_conditioning_edges.py), counting the verified solves")
 args = ap.parse_args()
+# the two modes write different files: a lazy-ring count must not overwrite the fuzz's disagreements
+args.name = args.name or ("exact_fuzz_lazy_rings" if args.lazy_rings else "exact_fuzz")
 if args.lazy_rings:
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
     from test_exact_conditioning_edges import lazy_ring

@@ -98,8 +98,6 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict
     return ckpt
 
 
-
-
 def _damage(ckpt: dict[str, Any]) -> str | None:
     """What is wrong with a loaded checkpoint's contents, in words, or None. A trainer only
     ever writes non-negative counters, its resolved config with every group named, and a state

@@ -241,7 +241,7 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
         v[torch.from_numpy(N)] = float("nan")
         return None, v
     loops = PNN.row == PNN.col        # the self-loops go on the diagonal, formed without cancellation
-    diag = _loop_diagonal(P, N, loops, PNN.row[loops], -qN)
+    diag = _loop_diagonal(_mass_away(P)[N], PNN.row[loops], -qN)
     scaled = np.where(loops, 0.0, scaled)
     A = sp.diags(diag, format="csr") - sp.csr_matrix((scaled, (PNN.row, PNN.col)), shape=(N.size, N.size))
     y = SparseSystem(A).solve(b)
@@ -365,17 +365,21 @@ def _ih_renewal(problem: TabularProblem) -> Solution:
     # scaled matrix at most e^{c − min q} (s_i ≤ q_i − min q − log P0_ij + s_j on each edge)
     sv, _ = _cheapest_paths(P.tocoo(), q - q.min(), np.arange(n) == r)
     sv = np.where(np.isfinite(sv), sv, 0.0)
-    sN = sv[N]
+    sN, qN = sv[N], q[N]
     log_w_r = np.log(row_r.data) - sv[row_r.col]
+    # what does not depend on c, formed once for the ~85 solves of the bisection
+    off, loop_rows = _mass_away(P)[N], PNN.row[loops]
+    log_edge = np.where(loops, -np.inf, np.log(PNN.data) + sN[PNN.row] - qN[PNN.row] - sN[PNN.col])
+    into = np.flatnonzero(to_r > 0)
+    log_rhs = sN[into] - qN[into] + np.log(to_r[into])
 
     def z_at(c: float):
         with np.errstate(over="ignore", under="ignore"):
-            diag = _loop_diagonal(P, N, loops, PNN.row[loops], c - q[N])
-            data = np.where(loops, 0.0, PNN.data * np.exp(sN[PNN.row] + c - q[N][PNN.row] - sN[PNN.col]))
-            A = sp.diags(diag, format="csr") - sp.csr_matrix((data, (PNN.row, PNN.col)), shape=(N.size, N.size))
+            diag = _loop_diagonal(off, loop_rows, c - qN)
+            A = sp.diags(diag, format="csr") - sp.csr_matrix((np.exp(log_edge + c), (PNN.row, PNN.col)),
+                                                             shape=(N.size, N.size))
             rhs = np.zeros(N.size)
-            into = to_r > 0
-            rhs[into] = np.exp(sN[into] + c - q[N][into] + np.log(to_r[into]))
+            rhs[into] = np.exp(log_rhs + c)
             yN = SparseSystem(A, method="direct").solve(rhs)
         if not (np.all(np.isfinite(yN)) and np.all(yN > 0)):
             return None, math.inf
@@ -427,20 +431,21 @@ def _cheapest_paths(P: sp.coo_matrix, step_cost: np.ndarray, targets: np.ndarray
     return csgraph.dijkstra(G, directed=True, indices=n)[:n], G
 
 
-def _loop_diagonal(P: sp.csr_matrix, rows: np.ndarray, loops: np.ndarray, loop_rows: np.ndarray,
-                   log_scale: np.ndarray) -> np.ndarray:
-    """The diagonal 1 − e^{log_scale} P0(x|x) of a z system over the states ``rows`` (``loops``
-    marks which have a self-loop, ``loop_rows`` their positions), formed as
-    −expm1(log_scale) + e^{log_scale} Σ_{x'≠x} P0(x'|x) from the edges that leave: by subtraction
-    it cancels at a nearly absorbing state with a rate near 0 (P0(x|x) = 1 − 1e-12 keeps 4
-    digits of 1 − P0(x|x), and A⁻¹ amplifies that by the exit time). P0's rows are taken as
-    exactly stochastic, as the jump-chain evaluator takes them."""
-    diag = np.ones(rows.size)
-    if not loops.any():
-        return diag
+def _mass_away(P: sp.csr_matrix) -> np.ndarray:
+    """Σ_{x'≠x} P0(x'|x) per state, from the edges that leave (not 1 − P0(x|x))."""
     Pc = P.tocoo()
     away = Pc.row != Pc.col
-    off = np.bincount(Pc.row[away], Pc.data[away], P.shape[0])[rows]
+    return np.bincount(Pc.row[away], Pc.data[away], P.shape[0])
+
+
+def _loop_diagonal(off: np.ndarray, loop_rows: np.ndarray, log_scale: np.ndarray) -> np.ndarray:
+    """The diagonal 1 − e^{log_scale} P0(x|x) of a z system (``off``: :func:`_mass_away` of its
+    states, ``loop_rows``: the positions of those with a self-loop), formed as
+    −expm1(log_scale) + e^{log_scale} Σ_{x'≠x} P0(x'|x): by subtraction it cancels at a nearly
+    absorbing state with a rate near 0 (P0(x|x) = 1 − 1e-12 keeps 4 digits of 1 − P0(x|x), and
+    A⁻¹ amplifies that by the exit time). P0's rows are taken as exactly stochastic, as the
+    jump-chain evaluator takes them."""
+    diag = np.ones(off.size)
     with np.errstate(over="ignore", under="ignore"):
         diag[loop_rows] = -np.expm1(log_scale[loop_rows]) + np.exp(log_scale[loop_rows]) * off[loop_rows]
     return diag

@@ -15,7 +15,6 @@ Conventions (``docs/MATH.md`` §1–2):
 from __future__ import annotations
 
 import math
-
 import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -209,7 +208,8 @@ class TabularProblem:
         Wielandt bounds (a component's root lies between its smallest and largest row sum) settle
         most cases; components they leave open get their root by a dense eigensolve."""
         q = self.q.numpy()
-        inside = labels[P.row] == labels[P.col]
+        row_label = labels[P.row]
+        inside = row_label == labels[P.col]
         # log row sums of G restricted to each state's own component (−inf: no edge stays inside)
         with np.errstate(divide="ignore"):
             log_r = -q + np.log(np.bincount(P.row[inside], P.data[inside], self.n))
@@ -232,7 +232,7 @@ class TabularProblem:
                 return None            # too large for a dense eigensolve: only its bounds are known
             local = -np.ones(self.n, dtype=np.int64)
             local[idx] = np.arange(idx.size)
-            e = inside & (labels[P.row] == c)
+            e = inside & (row_label == c)
             shift = float(q[idx].min())
             G = np.zeros((idx.size, idx.size))
             np.add.at(G, (local[P.row[e]], local[P.col[e]]), P.data[e] * np.exp(shift - q[P.row[e]]))

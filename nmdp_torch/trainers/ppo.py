@@ -45,6 +45,7 @@ def frames_per_batch(algo_cfg, horizon: int) -> int:
     f = algo_cfg.get("frames_per_batch")
     return int(algo_cfg.num_envs) * int(horizon) if f is None else int(f)
 
+
 def minibatch_size(algo_cfg, frames: int, largest: int = 1000) -> int:
     """``algo.minibatch``, or the largest divisor of ``frames`` up to ``largest`` (1000 where it
     divides, as before; a 15-step horizon with 100 environments gets 750, not a refusal)."""
