@@ -114,16 +114,16 @@ def _one_line_composition_error(e: BaseException, overrides: list[str], conf: st
         if options:          # a missing option: name the ones there are, on the same line
             text = text[:options.start()] + f"options: {', '.join(options.group(2).split())}"
         for ln in text.splitlines():
-            ln = ln.strip()
-            ln = ln.rstrip(":")
+            ln = ln.strip().rstrip(":")
             if ln and "HYDRA_FULL_ERROR" not in ln and ln not in lines and not ln.startswith("object_type="):
                 lines.append(ln)
     msg = "; ".join(lines) or type(e).__name__
     # a problem config's algo settings (float32 for pendulum_lmdp) belong to its own algorithm
     m = re.search(r"In 'problem/(\w+)'.*Key '(\w+)' not in '(\w+)'", msg)
-    if m:
-        default = re.search(r"override /algo:\s*(\w+)", open(os.path.join(conf, "problem", f"{m.group(1)}.yaml")).read()) \
-            if os.path.isfile(os.path.join(conf, "problem", f"{m.group(1)}.yaml")) else None
+    yaml = os.path.join(conf, "problem", f"{m.group(1)}.yaml") if m else ""
+    if m and os.path.isfile(yaml):
+        with open(yaml) as f:
+            default = re.search(r"override /algo:\s*(\w+)", f.read())
         chosen = [o.split("=", 1)[1] for o in overrides if _key(o) == "algo"]
         if default:
             msg = (f"problem={m.group(1)} sets algo.{m.group(2)} for its own algorithm algo={default.group(1)}, "

@@ -155,13 +155,13 @@ def _combinations(cfg: DictConfig) -> None:
         if p.cost_low > p.cost_high:
             raise ConfigError(f"problem.cost_low={p.cost_low} must be <= problem.cost_high={p.cost_high}")
     a, f = cfg.get("algo"), cfg.get("formulation")
-    if f is not None and str(getattr(f.get("name"), "value", f.get("name"))) == "ihd" \
-            and not (f.get("gamma") is not None and 0.0 < float(f.gamma) < 1.0):
+    form = None if f is None else str(getattr(f.get("name"), "value", f.get("name")))
+    if form == "ihd" and not (f.get("gamma") is not None and 0.0 < float(f.gamma) < 1.0):
         # on any problem (a continuous LMDP trained with γ = 1.5 for minutes, its J growing to 1e87)
         raise ConfigError(f"formulation.gamma={f.get('gamma')}: must lie in (0, 1) for the discounted "
                           f"formulation (formulation=ihd)")
-    if a is not None and f is not None and str(getattr(f.get("name"), "value", f.get("name"))) == "ih" \
-            and a.get("burn_in") is not None and a.get("horizon") is not None and a.burn_in >= a.horizon:
+    if (a is not None and form == "ih" and a.get("burn_in") is not None and a.get("horizon") is not None
+            and a.burn_in >= a.horizon):
         raise ConfigError(f"algo.burn_in={a.burn_in} must be < algo.horizon={a.horizon}: average cost "
                           "(formulation=ih) averages the steps after the burn-in")
     if p.name == "lds_ring" and p.actuated_every > p.n:
