@@ -8,6 +8,7 @@ averages them, so every rank takes the same step.
 
 from __future__ import annotations
 
+import atexit
 import os
 
 import torch
@@ -23,6 +24,15 @@ def init() -> None:
     rank, size = world()
     if size > 1 and not dist.is_initialized():
         dist.init_process_group("gloo")
+        # torn down before the interpreter is: left to the interpreter's own exit, gloo's threads
+        # sometimes die in "terminate called without an active exception" (SIGABRT, seen once
+        # in CI on the data-parallel test, whose ranks had all finished their work)
+        atexit.register(_shutdown)
+
+
+def _shutdown() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def is_main() -> bool:
