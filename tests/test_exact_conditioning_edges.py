@@ -176,13 +176,15 @@ def test_kl_per_state_has_relative_accuracy(scale):
         assert abs(kl[i] - float(exact)) <= 1e-9 * float(exact) + 1e-24, (i, kl[i], float(exact))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5, 13, 14])
 def test_average_cost_on_a_nearly_splitting_chain_by_renewal(seed):
     """A lazy ring with 400–500-nat cost spikes: the optimal chain nearly splits at the spikes
     (crossing probabilities below float64's range), so Newton's policy evaluations fail and the
     eigenvector starts underflow. c* is then found as the rate at which the cycle from a
     recurrent state back to itself is fair (a first-exit solve per trial rate, bisection;
-    docs/MATH.md §2b); 26 of 40 such rings verify this way, against 1 of 40 before."""
+    docs/MATH.md §2b). Seeds 4, 5, 13 and 14 raised until the renewal was re-anchored in the
+    block that is cheapest to stay in (the first reference lay outside it: r's own equation
+    stayed off by 2e-6 … 5e-6)."""
     P, q, mu0 = lazy_ring(seed, 60, "spikes")
     problem = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(60, bool)).validate("ih")
     sol = lmdp.solve(problem, "ih")
@@ -192,6 +194,40 @@ def test_average_cost_on_a_nearly_splitting_chain_by_renewal(seed):
     assert abs(sol.objective + math.log(rho)) <= 1e-13
     scale = max(1.0, float(sol.v.abs().max()))
     assert lmdp.bellman_residual(problem, sol.v, "ih", rho=sol.rho).abs().max() <= 1e-9 * scale
+
+
+def test_renewal_values_against_1000_digit_noda_iteration():
+    """v on a nearly splitting ring (seed 4: v spans ~1580 nats, z down to e^{-1580}), against
+    Noda's inverse iteration (shift = the Collatz–Wielandt bound max (Gz)/z ≥ λ, so it converges
+    quadratically from above) in 1000-digit arithmetic, which resolves every component of z.
+    60 digits do not: there every z below e^{-140} is noise (v off by 1400 nats)."""
+    import mpmath
+    P, q, mu0 = lazy_ring(4, 60, "spikes")
+    problem = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(60, bool)).validate("ih")
+    sol = lmdp.solve(problem, "ih")
+    assert sol.method == "renewal"
+    Pn = problem.scipy_P0().toarray()          # rows exactly as the solver takes them
+    n = 60
+    with mpmath.workdps(1000):
+        G = mpmath.matrix(n, n)
+        for i, j in zip(*np.nonzero(Pn)):
+            G[i, j] = mpmath.exp(-mpmath.mpf(q[i])) * mpmath.mpf(Pn[i, j])
+        z = mpmath.matrix([1] * n)
+        shift = max(sum(G[i, j] for j in range(n)) for i in range(n))     # ≥ λ (row sums)
+        for _ in range(60):
+            z = mpmath.lu_solve(shift * mpmath.eye(n) - G, z)
+            z = z / max(abs(zi) for zi in z)
+            Gz = G * z
+            new = max(Gz[i] / z[i] for i in range(n))
+            if abs(new - shift) < mpmath.mpf(10) ** -900:
+                break
+            shift = new
+        c_ref = float(-mpmath.log(shift))
+        v_ref = np.array([float(-mpmath.log(zi)) for zi in z])
+    v = sol.v.numpy()
+    assert v.max() - v.min() > 1000                                     # the hard regime
+    assert abs(sol.objective - c_ref) <= 1e-15                          # c* ~ 1.3e-8; 2.6e-17 measured
+    assert np.abs((v - v[0]) - (v_ref - v_ref[0])).max() <= 1e-6       # 1.3e-8 measured
 
 
 def weak_blocks(seed: int):

@@ -336,7 +336,32 @@ def _ih_scaled_eigenvector(problem: TabularProblem, s: torch.Tensor, max_iterati
 RENEWAL_MAX_N = 5_000     # bisection on c*: ~85 sparse LU solves of n − 1 unknowns
 
 
-def _ih_renewal(problem: TabularProblem) -> Solution:
+def _ih_renewal(problem: TabularProblem, max_anchors: int = 4) -> Solution:
+    """Average cost by renewal at a reference state (:func:`_ih_renewal_at`), re-anchored where
+    the first reference was a poor one.
+
+    Where the optimal chain nearly splits into blocks, c* is (to rounding) the rate of the
+    cheapest block B. Anchored at r outside B, c* lies within the coupling (e^{-hundreds} of
+    nats) of c_N, the rate at which avoiding r is itself fair, where the first-exit system is
+    singular: the bisection then stops short of c* and the cycle from r does not close
+    (measured: F = −5e-6 at the last positive solve). Just above c_N the solve's answer is
+    dominated by −φ_B/ε (φ_B the Perron vector of B, ε the small negative eigenvalue), so the
+    next reference is where that negative part is largest in z (not in the scaled y); anchored
+    in B the system is well conditioned at c*. Each answer is judged by its Bellman residual."""
+    sol, r, peak = _ih_renewal_at(problem)
+    tried, best = [r], sol
+    while not _verified(best) and peak is not None and peak not in tried and len(tried) < max_anchors:
+        try:
+            sol, r, peak = _ih_renewal_at(problem, peak)
+        except (NumericalError, SingularSystemError):
+            break
+        tried.append(r)
+        if sol.residual < best.residual:
+            best = sol
+    return best
+
+
+def _ih_renewal_at(problem: TabularProblem, r: int | None = None) -> tuple[Solution, int, int]:
     """Average cost as a first exit to a recurrent state r (docs/MATH.md §2b): for a rate c,
     z_c(x) = E_P0[exp(−Σ (q − c)) up to the first visit to r] solves the linear system
     (I − diag(e^{c−q}) P0_NN) z_N = e^{c−q} P0_{N r}  (N: every state but r, z(r) = 1),
@@ -353,8 +378,9 @@ def _ih_renewal(problem: TabularProblem) -> Solution:
     n = problem.n
     q = problem.q.numpy()
     P = problem.scipy_P0().tocsr()
-    stay = stay_cost(problem.indptr.numpy(), problem.indices.numpy(), problem.log_p0.numpy(), q)
-    r = int(np.argmin(stay))
+    if r is None:
+        stay = stay_cost(problem.indptr.numpy(), problem.indices.numpy(), problem.log_p0.numpy(), q)
+        r = int(np.argmin(stay))
     N = np.flatnonzero(np.arange(n) != r)
     PNN = P[N][:, N].tocoo()
     to_r = np.asarray(P[N][:, [r]].todense()).ravel()
@@ -373,6 +399,8 @@ def _ih_renewal(problem: TabularProblem) -> Solution:
     into = np.flatnonzero(to_r > 0)
     log_rhs = sN[into] - qN[into] + np.log(to_r[into])
 
+    crossing = [None]       # a state of the block that made the last failed solve fail
+
     def z_at(c: float):
         with np.errstate(over="ignore", under="ignore"):
             diag = _loop_diagonal(off, loop_rows, c - qN)
@@ -382,6 +410,14 @@ def _ih_renewal(problem: TabularProblem) -> Solution:
             rhs[into] = np.exp(log_rhs + c)
             yN = SparseSystem(A, method="direct").solve(rhs)
         if not (np.all(np.isfinite(yN)) and np.all(yN > 0)):
+            # past c_N the solve's answer is dominated by −φ_B/ε, φ_B the Perron vector of the
+            # block that is cheaper to stay in than r's: its largest unscaled negative part
+            # (log|z| = log|y| − s) marks that block, a better reference
+            neg = np.isfinite(yN) & (yN < 0)
+            if neg.any():
+                with np.errstate(divide="ignore"):
+                    score = np.where(neg, np.log(np.where(neg, -yN, 1.0)) - sN, -np.inf)
+                crossing[0] = int(N[np.argmax(score)])
             return None, math.inf
         y = np.ones(n)
         y[N] = yN
@@ -407,8 +443,9 @@ def _ih_renewal(problem: TabularProblem) -> Solution:
         raise NumericalError("renewal: the scaled z left float64's range")
     v = torch.from_numpy(sv - np.log(z))
     res = bellman_residual(problem, v, "ih", rho=c).abs().max().item()
-    return Solution(v=v, tilt=v, objective=c, log_pi=tilted_log_pi(problem, v), residual=res,
-                    iterations=it, method="renewal", rho=c)
+    sol = Solution(v=v, tilt=v, objective=c, log_pi=tilted_log_pi(problem, v), residual=res,
+                   iterations=it, method="renewal", rho=c)
+    return sol, r, crossing[0]
 
 
 def _passive_value(problem, formulation, gamma) -> torch.Tensor:
