@@ -196,6 +196,48 @@ def test_average_cost_on_a_nearly_splitting_chain_by_renewal(seed):
     assert lmdp.bellman_residual(problem, sol.v, "ih", rho=sol.rho).abs().max() <= 1e-9 * scale
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_average_cost_on_long_lazy_spike_rings(seed):
+    """150-state lazy spike rings: v spans 3000–5000 nats. The renewal's first scaling (cheapest
+    path costs of the step chain) drifted from v by ~log(1/(1 − P0(x|x))) per lazy state, and y
+    left float64's range (3 of 4 raised); path costs of the jump chain (the stay folded in as a
+    geometric series) keep y representable, and the answer is at rounding."""
+    P, q, mu0 = lazy_ring(seed, 150, "spikes")
+    problem = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(150, bool)).validate("ih")
+    sol = lmdp.solve(problem, "ih")
+    scale = max(1.0, float(sol.v.abs().max()))
+    assert scale > 2000
+    assert sol.residual <= 1e-12 * scale
+    rho = max(abs(np.linalg.eigvals(np.exp(-q)[:, None] * P)))
+    assert abs(sol.objective + math.log(rho)) <= 1e-13
+
+
+def test_an_impossible_answer_is_rejected_whatever_its_residual():
+    """A residual bounds c*'s error only absolutely, so a verified residual can still carry an
+    impossible value (sweeps on a 3000-state lazy ring returned c = −8.7e-9 with q ≥ 0, residual
+    1.5e-5 ≤ 1e-9 × max|v|). The answers are bounded: min q ≤ c* ≤ the cheapest stay;
+    min q/(1 − γ) ≤ v*_IHD ≤ max q/(1 − γ); v*_FE ≥ min(0, min terminal q) when q ≥ 0."""
+    from dataclasses import replace
+    from nmdp_torch.formulation import Formulation
+    P, q, mu0 = lazy_ring(0, 12, "spikes")
+    q = q + 1.0
+    problem = make_problem(sp.csr_matrix(P), q, mu0, np.zeros(12, bool)).validate("ih")
+    ih = Formulation.of("ih")
+    sol = lmdp.solve(problem, ih)
+    assert lmdp._rejection(problem, ih, sol) is None
+    below = replace(sol, objective=q.min() - 1e-6, rho=q.min() - 1e-6)
+    assert "below min q" in lmdp._rejection(problem, ih, below)
+    loops = P.diagonal() > 0
+    stay = (q - np.log(np.where(loops, P.diagonal(), 1.0)))[loops].min()
+    above = replace(sol, objective=stay + 1e-6, rho=stay + 1e-6)
+    assert "staying at state" in lmdp._rejection(problem, ih, above)
+    ihd = Formulation.of("ihd", 0.9)
+    sol = lmdp.solve(problem, ihd)
+    assert lmdp._rejection(problem, ihd, sol) is None
+    assert "outside" in lmdp._rejection(problem, ihd, replace(sol, v=sol.v * 0 + q.min() / 0.1 - 1.0))
+    assert "outside" in lmdp._rejection(problem, ihd, replace(sol, v=sol.v * 0 + q.max() / 0.1 + 1.0))
+
+
 def test_renewal_values_against_1000_digit_noda_iteration():
     """v on a nearly splitting ring (seed 4: v spans ~1580 nats, z down to e^{-1580}), against
     Noda's inverse iteration (shift = the Collatz–Wielandt bound max (Gz)/z ≥ λ, so it converges

@@ -99,9 +99,22 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
     best, failures = None, []
     if method == "sweep" or (method == "auto" and problem.n > SWEEP_MIN_N):
         sol = _sweep(problem, formulation, gamma, tol)
-        if _verified(sol):
+        reason = _rejection(problem, formulation, sol)
+        if reason is None and formulation.average_cost and problem.n <= RENEWAL_MAX_N \
+                and sol.residual > 1e-11 * max(1.0, float(sol.v.abs().max())):
+            # verified, but far from rounding: c*'s error is only bounded by the residual
+            # (a 3000-state lazy ring: c = 1.3e-7 at residual 4.7e-5, where the renewal, scaled by
+            # the sweeps' v, reaches 6.8e-7 with c = 1.5e-11); keep the tighter of the two
+            try:
+                polished = _ih_renewal(problem, guess=sol.v)
+            except (NumericalError, SingularSystemError):
+                polished = None
+            if polished is not None and polished.residual < sol.residual \
+                    and _rejection(problem, formulation, polished) is None:
+                return polished
+        if reason is None:
             return sol
-        failures.append(f"{sol.method}: residual {sol.residual:.3g} after {sol.iterations} sweeps")
+        failures.append(f"{sol.method}: {reason} after {sol.iterations} sweeps")
         best = sol
     if problem.n <= DIRECT_MAX_N:
         starts = {"fe": [lambda: _fe_z(problem)], "ih": [lambda: _ih_z(problem)],
@@ -120,26 +133,33 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
         except (NumericalError, SingularSystemError) as e:
             failures.append(str(e))
             continue
-        if _verified(sol):
+        reason = _rejection(problem, formulation, sol)
+        if reason is None:
             return sol
-        failures.append(f"{sol.method}: residual {sol.residual:.3g}")
+        failures.append(f"{sol.method}: {reason}")
         if best is None or sol.residual < best.residual:
             best = sol
     if formulation.average_cost and problem.n <= RENEWAL_MAX_N:
-        try:
-            sol = _ih_renewal(problem)
-        except (NumericalError, SingularSystemError) as e:
-            failures.append(str(e))
-        else:
-            if _verified(sol):
+        # scaled by path costs, then by the best iterate so far (where v spans 10⁴ nats, path
+        # costs drift hundreds of nats from v over a long chain, past y's float64 range)
+        guesses = [None] + ([best.v] if best is not None and bool(torch.isfinite(best.v).all()) else [])
+        for guess in guesses:
+            try:
+                sol = _ih_renewal(problem, guess=guess)
+            except (NumericalError, SingularSystemError) as e:
+                failures.append(str(e))
+                continue
+            reason = _rejection(problem, formulation, sol)
+            if reason is None:
                 return sol
-            failures.append(f"{sol.method}: residual {sol.residual:.3g}")
+            failures.append(f"{sol.method}: {reason}")
     if problem.n <= VALUE_ITERATION_MAX_N:
         v0 = best.v if best is not None and bool(torch.isfinite(best.v).all()) else None
         sol = solve_by_iteration(problem, formulation, gamma, tol=tol, v0=v0)
-        if _verified(sol):
+        reason = _rejection(problem, formulation, sol)
+        if reason is None:
             return sol
-        failures.append(f"value iteration: residual {sol.residual:.3g} after {sol.iterations} sweeps")
+        failures.append(f"value iteration: {reason} after {sol.iterations} sweeps")
     raise NumericalError(f"lmdp.solve({formulation}) could not verify any answer on {problem.name} "
                          f"({problem.n} states): " + "; ".join(failures))
 
@@ -189,6 +209,49 @@ VALUE_ITERATION_MAX_N = 200_000
 def _verified(sol: "Solution") -> bool:
     scale = max(1.0, float(sol.v.abs().max())) if bool(torch.isfinite(sol.v).all()) else math.inf
     return math.isfinite(sol.objective) and sol.residual <= ACCEPT * scale
+
+
+def _rejection(problem: TabularProblem, formulation: Formulation, sol: "Solution") -> str | None:
+    """Why ``sol`` cannot be returned (None: it can): its Bellman residual, or a value outside
+    what any policy can achieve. The residual bounds c*'s error only absolutely (|c − c*| ≤
+    max|r|, docs/MATH.md §2a), and where v spans 10⁴ nats a residual of 1e-9 × max|v| can exceed
+    c* itself: sweeps on a 3000-state lazy ring "verified" an average cost of −8.7e-9 with q ≥ 0.
+    Bounds: c* ≥ min q (KL ≥ 0) and c* ≤ q(x) − log P0(x|x) (staying at x for ever);
+    IHD: min q/(1 − γ) ≤ v* ≤ max q/(1 − γ) (the passive policy's cost bounds it above); FE with q ≥ 0: v* ≥ min(0, min terminal q)."""
+    if not _verified(sol):
+        return f"residual {sol.residual:.3g}"
+    q = problem.q.numpy()
+
+    def slack(bound):
+        return 1e-12 * max(1.0, abs(bound))
+
+    if formulation.average_cost:
+        c = sol.objective
+        if c < q.min() - slack(q.min()):
+            return f"average cost {c:.6g} below min q = {q.min():.6g} (impossible; residual {sol.residual:.3g})"
+        from .sweeping import stay_cost
+        stay = stay_cost(problem.indptr.numpy(), problem.indices.numpy(), problem.log_p0.numpy(), q)
+        looped = np.zeros(problem.n, bool)
+        looped[problem.edge_row.numpy()[problem.indices.numpy() == problem.edge_row.numpy()]] = True
+        if looped.any():
+            x = int(np.flatnonzero(looped)[np.argmin(stay[looped])])
+            if c > stay[x] + slack(stay[x]):
+                return (f"average cost {c:.6g} above {stay[x]:.6g}, the cost of staying at state {x} "
+                        f"(impossible; residual {sol.residual:.3g})")
+        return None
+    v = sol.v.numpy()
+    scale = ACCEPT * max(1.0, float(np.abs(v).max()))
+    if formulation.discounted:
+        low, high = q.min() / (1 - formulation.gamma), q.max() / (1 - formulation.gamma)
+        if v.min() < low - scale or v.max() > high + scale:
+            return f"a value outside [{low:.6g}, {high:.6g}] (impossible; residual {sol.residual:.3g})"
+        return None
+    nonterminal = problem.nonterminal.numpy()
+    if formulation.first_exit and nonterminal.any() and (~nonterminal).any() and q[nonterminal].min() >= 0:
+        low = min(0.0, q[~nonterminal].min())
+        if v[nonterminal].min() < low - scale:
+            return f"a value {v[nonterminal].min():.6g} below {low:.6g} (impossible; residual {sol.residual:.3g})"
+    return None
 
 
 def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
@@ -336,7 +399,7 @@ def _ih_scaled_eigenvector(problem: TabularProblem, s: torch.Tensor, max_iterati
 RENEWAL_MAX_N = 5_000     # bisection on c*: ~85 sparse LU solves of n − 1 unknowns
 
 
-def _ih_renewal(problem: TabularProblem, max_anchors: int = 4) -> Solution:
+def _ih_renewal(problem: TabularProblem, max_anchors: int = 4, guess: torch.Tensor | None = None) -> Solution:
     """Average cost by renewal at a reference state (:func:`_ih_renewal_at`), re-anchored where
     the first reference was a poor one.
 
@@ -348,11 +411,14 @@ def _ih_renewal(problem: TabularProblem, max_anchors: int = 4) -> Solution:
     dominated by −φ_B/ε (φ_B the Perron vector of B, ε the small negative eigenvalue), so the
     next reference is where that negative part is largest in z (not in the scaled y); anchored
     in B the system is well conditioned at c*. Each answer is judged by its Bellman residual."""
-    sol, r, peak = _ih_renewal_at(problem)
+    def at_rounding(sol):   # verified can still leave r's equation 1e-7 off where v spans 10³ nats
+        return sol.residual <= 1e-13 * max(1.0, float(sol.v.abs().max()))
+
+    sol, r, peak = _ih_renewal_at(problem, guess=guess)
     tried, best = [r], sol
-    while not _verified(best) and peak is not None and peak not in tried and len(tried) < max_anchors:
+    while not at_rounding(best) and peak is not None and peak not in tried and len(tried) < max_anchors:
         try:
-            sol, r, peak = _ih_renewal_at(problem, peak)
+            sol, r, peak = _ih_renewal_at(problem, peak, guess=guess)
         except (NumericalError, SingularSystemError):
             break
         tried.append(r)
@@ -361,7 +427,8 @@ def _ih_renewal(problem: TabularProblem, max_anchors: int = 4) -> Solution:
     return best
 
 
-def _ih_renewal_at(problem: TabularProblem, r: int | None = None) -> tuple[Solution, int, int]:
+def _ih_renewal_at(problem: TabularProblem, r: int | None = None,
+                   guess: torch.Tensor | None = None) -> tuple[Solution, int, int]:
     """Average cost as a first exit to a recurrent state r (docs/MATH.md §2b): for a rate c,
     z_c(x) = E_P0[exp(−Σ (q − c)) up to the first visit to r] solves the linear system
     (I − diag(e^{c−q}) P0_NN) z_N = e^{c−q} P0_{N r}  (N: every state but r, z(r) = 1),
@@ -387,10 +454,21 @@ def _ih_renewal_at(problem: TabularProblem, r: int | None = None) -> tuple[Solut
     row_r = P[r].tocoo()
     loops = PNN.row == PNN.col
     # z spans e^{-(thousands)} where costs spike: solve for y = e^{s} z instead, s the cheapest
-    # path cost to r with step costs q − min q − log P0 ≥ 0, which keeps every entry of the
-    # scaled matrix at most e^{c − min q} (s_i ≤ q_i − min q − log P0_ij + s_j on each edge)
-    sv, _ = _cheapest_paths(P.tocoo(), q - q.min(), np.arange(n) == r)
-    sv = np.where(np.isfinite(sv), sv, 0.0)
+    # path cost to r in the jump chain at the rate min q: leaving x by x' costs
+    # −log[e^{−a} P0(x'|x) / (1 − e^{−a} P0(x|x))] ≥ 0, a = q(x) − min q, the stay folded in as
+    # the geometric series it is. Path costs of the step chain (q − min q − log P0 per step)
+    # ignore that series and overshoot v by ~log(1/(1 − P0(x|x))) per lazy state: 7–14 nats a
+    # hop on a lazy ring, past float64's range of y beyond ~60 hops. Scaled so, each row's
+    # off-diagonal entries are at most e^{c − min q} times its diagonal.
+    a = q - q.min()
+    loop_all = P.tocoo()
+    stay_diag = _loop_diagonal(_mass_away(P), loop_all.row[loop_all.row == loop_all.col], -a)
+    if guess is not None:     # an approximate v (e.g. the sweeps'): y ≈ 1 where it is close
+        sv = guess.numpy() - float(guess[r])
+    else:
+        with np.errstate(divide="ignore"):
+            sv, _ = _cheapest_paths(P.tocoo(), a + np.log(stay_diag), np.arange(n) == r)
+        sv = np.where(np.isfinite(sv), sv, 0.0)
     sN, qN = sv[N], q[N]
     log_w_r = np.log(row_r.data) - sv[row_r.col]
     # what does not depend on c, formed once for the ~85 solves of the bisection
@@ -458,7 +536,9 @@ def _cheapest_paths(P: sp.coo_matrix, step_cost: np.ndarray, targets: np.ndarray
     where no target is reachable). Returns the costs and the graph (a virtual source n joined to
     the targets), for a breadth-first pass over the same tree."""
     n = step_cost.size
-    w = step_cost[P.row] - np.log(P.data) + 1e-300   # csgraph treats 0 weights as missing edges
+    # ≥ 0 up to rounding (a jump-chain cost can round to −1e-16); csgraph treats 0 weights
+    # as missing edges
+    w = np.maximum(step_cost[P.row] - np.log(P.data), 0.0) + 1e-300
     keep = P.row != P.col
     t = np.flatnonzero(targets)
     rows = np.concatenate([P.col[keep], np.full(t.size, n)])   # reversed: x' -> x
