@@ -32,3 +32,6 @@ if __name__ == "__main__":
     sys.argv = resume_argv(sys.argv)   # resume=CKPT: compose the checkpoint's run, not the default
     check_composes(sys.argv, "train")  # a config Hydra cannot compose: one line, exit status 2
     main()
+    from nmdp_torch import distributed
+
+    distributed.exit_worker()          # under torchrun: no interpreter teardown (see there)

@@ -35,6 +35,29 @@ def _shutdown() -> None:
         dist.destroy_process_group()
 
 
+def exit_worker(status: int = 0) -> None:
+    """End a torchrun worker whose work is done: wait for the other ranks, tear the group down,
+    flush what was written, and leave without the interpreter's teardown. There, a native
+    thread destroyed while still joinable had killed a rank with "terminate called without an
+    active exception" (SIGABRT after a finished run, seen in CI on the data-parallel test even
+    with the group destroyed at exit), so a run's status depended on teardown order, not on its work.
+    Does nothing outside torchrun."""
+    if world()[1] <= 1:
+        return
+    import logging
+    import sys
+    if active():
+        dist.barrier()
+        _shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    logging.shutdown()
+    os._exit(status)
+
+
 def is_main() -> bool:
     return world()[0] == 0
 

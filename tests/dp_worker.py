@@ -44,3 +44,4 @@ def main(spec_path: str, out_dir: str) -> None:
 
 if __name__ == "__main__":
     main(sys.argv[1], sys.argv[2])
+    distributed.exit_worker()

@@ -94,6 +94,10 @@ def test_the_issue_command_runs_under_torchrun_in_rank_0s_folder(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert torch.load(tmp_path / "run_0" / "checkpoint.pt", weights_only=True)["iteration"] == 3
     assert not (tmp_path / "run_1").exists()
+    # the workers leave without the interpreter's teardown (distributed.exit_worker): what they
+    # wrote last is still flushed, on stderr and in the run's log
+    assert "tensorboard: tensorboard --logdir" in r.stderr
+    assert "tensorboard: tensorboard --logdir" in (tmp_path / "run_0" / "train.log").read_text()
 
 
 def _pooled_single_process(overrides: list[str], k: int, m: int, ranks: int = 2):
