@@ -238,6 +238,29 @@ def test_an_impossible_answer_is_rejected_whatever_its_residual():
     assert "outside" in lmdp._rejection(problem, ihd, replace(sol, v=sol.v * 0 + q.max() / 0.1 + 1.0))
 
 
+@pytest.mark.slow
+def test_average_cost_on_a_2100_state_random_graph_by_re_anchored_renewal():
+    """The fuzzer's random graph (3 random successors and a 0.05 ring edge per state) with q in
+    [50, 300], 2100 states: the optimal chain dwells on a cheap cycle and returns to the rest
+    with probabilities e^{-hundreds}. The sweeps stall (residual ~100), Newton's evaluations
+    cannot pin the chain, and the renewal's first reference lies off the cycle: its scaled z left
+    float64's range there and it raised (a singular factor at one trial rate did too). Re-anchored
+    where the failed solve points, it verifies (~4 min)."""
+    rng = np.random.default_rng(5006)
+    n = 2100
+    P = np.zeros((n, n))
+    P[np.repeat(np.arange(n), 3), rng.integers(0, n, n * 3)] = rng.uniform(.01, 1, n * 3)
+    P += np.roll(np.eye(n), 1, 1) * .05
+    P /= P.sum(1, keepdims=True)
+    q = [rng.uniform(0, 5, n), rng.uniform(50, 300, n), rng.uniform(size=n), 10.0 ** rng.uniform(-6, 2, n)][1]
+    problem = make_problem(sp.csr_matrix(P), q, rng.dirichlet(np.ones(n)), np.zeros(n, bool)).validate("ih")
+    sol = lmdp.solve(problem, "ih")
+    scale = max(1.0, float(sol.v.abs().max()))
+    assert sol.residual <= 1e-12 * scale
+    rho = max(abs(np.linalg.eigvals(np.exp(-q)[:, None] * problem.scipy_P0().toarray())))
+    assert abs(sol.objective + math.log(rho)) <= 1e-12 * abs(sol.objective)
+
+
 def test_renewal_values_against_1000_digit_noda_iteration():
     """v on a nearly splitting ring (seed 4: v spans ~1580 nats, z down to e^{-1580}), against
     Noda's inverse iteration (shift = the Collatz–Wielandt bound max (Gz)/z ≥ λ, so it converges

@@ -396,6 +396,14 @@ def _ih_scaled_eigenvector(problem: TabularProblem, s: torch.Tensor, max_iterati
     return v, v, sigma
 
 
+class RenewalFailed(NumericalError):
+    """A renewal solve that failed at one reference state, with where the next should be."""
+
+    def __init__(self, message: str, reference: int, crossing: int | None):
+        super().__init__(message)
+        self.reference, self.crossing = reference, crossing
+
+
 RENEWAL_MAX_N = 5_000     # bisection on c*: ~85 sparse LU solves of n − 1 unknowns
 
 
@@ -414,16 +422,21 @@ def _ih_renewal(problem: TabularProblem, max_anchors: int = 4, guess: torch.Tens
     def at_rounding(sol):   # verified can still leave r's equation 1e-7 off where v spans 10³ nats
         return sol.residual <= 1e-13 * max(1.0, float(sol.v.abs().max()))
 
-    sol, r, peak = _ih_renewal_at(problem, guess=guess)
-    tried, best = [r], sol
-    while not at_rounding(best) and peak is not None and peak not in tried and len(tried) < max_anchors:
+    best, anchor, tried, failure = None, None, [], None
+    while len(tried) < max_anchors:
         try:
-            sol, r, peak = _ih_renewal_at(problem, peak, guess=guess)
-        except (NumericalError, SingularSystemError):
-            break
+            sol, r, peak = _ih_renewal_at(problem, anchor, guess=guess)
+        except RenewalFailed as e:       # anchored outside the cheapest block, z can leave the range too
+            failure, r, peak = e, e.reference, e.crossing
+        else:
+            if best is None or sol.residual < best.residual:
+                best = sol
         tried.append(r)
-        if sol.residual < best.residual:
-            best = sol
+        if (best is not None and at_rounding(best)) or peak is None or peak in tried:
+            break
+        anchor = peak
+    if best is None:
+        raise NumericalError(f"{failure} (anchored at {', '.join(map(str, tried))})")
     return best
 
 
@@ -486,7 +499,10 @@ def _ih_renewal_at(problem: TabularProblem, r: int | None = None,
                                                              shape=(N.size, N.size))
             rhs = np.zeros(N.size)
             rhs[into] = np.exp(log_rhs + c)
-            yN = SparseSystem(A, method="direct").solve(rhs)
+            try:
+                yN = SparseSystem(A, method="direct").solve(rhs)
+            except SingularSystemError:       # exactly singular at this rate: c_N, or past it
+                return None, math.inf
         if not (np.all(np.isfinite(yN)) and np.all(yN > 0)):
             # past c_N the solve's answer is dominated by −φ_B/ε, φ_B the Perron vector of the
             # block that is cheaper to stay in than r's: its largest unscaled negative part
@@ -505,7 +521,8 @@ def _ih_renewal_at(problem: TabularProblem, r: int | None = None,
     lo, hi = float(q.min()), float(q.max()) + 1.0
     z_lo, f_lo = z_at(lo)
     if z_lo is None or f_lo > 0:
-        raise NumericalError("renewal: the return to the reference state is not fair below min q (no solution)")
+        raise RenewalFailed("renewal: the return to the reference state is not fair below min q (no solution)",
+                            r, crossing[0])
     z, it = z_lo, 0
     for it in range(1, 200):
         mid = 0.5 * (lo + hi)
@@ -518,7 +535,7 @@ def _ih_renewal_at(problem: TabularProblem, r: int | None = None,
             hi = mid
     c = lo
     if not np.all((z > Z_MIN) & (z < 1 / Z_MIN)):
-        raise NumericalError("renewal: the scaled z left float64's range")
+        raise RenewalFailed("renewal: the scaled z left float64's range", r, crossing[0])
     v = torch.from_numpy(sv - np.log(z))
     res = bellman_residual(problem, v, "ih", rho=c).abs().max().item()
     sol = Solution(v=v, tilt=v, objective=c, log_pi=tilted_log_pi(problem, v), residual=res,
