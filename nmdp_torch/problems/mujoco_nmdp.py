@@ -447,6 +447,10 @@ class MuJoCoNMDP:
             self._inv_model = copy.copy(model)
             self._inv_model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
         self._inv = mujoco.MjData(self._inv_model)
+        # joints with actuatorgravcomp: MuJoCo adds their gravity compensation to qfrc_actuator, so
+        # inverse dynamics sees it in the actuators' force; 1.0 on their dofs (None: no such joint)
+        act_gc = model.jnt_actgravcomp[model.dof_jntid].astype(np.float64) if model.nv else np.zeros(0)
+        self._actuator_gravcomp = act_gc if (act_gc.any() and model.ngravcomp) else None
         self.nstate = mujoco.mj_stateSize(model, _FULL)
         self._template = np.empty(self.nstate)        # the default full state (mocap poses, …)
         mujoco.mj_getState(model, mujoco.MjData(model), self._template, _FULL)
@@ -717,13 +721,16 @@ class MuJoCoNMDP:
         acc = ((qvel[:, 1:] - qvel[:, :T]) / self.dt).reshape(-1, self.nv).numpy()
         out = np.empty((q.shape[0], self.nv))
         d, model, inverse = self._inv, self._inv_model, mujoco.mj_inverse
-        dq, dv, da, f = d.qpos, d.qvel, d.qacc, d.qfrc_inverse      # views, bound once
+        dq, dv, da, f, gc = d.qpos, d.qvel, d.qacc, d.qfrc_inverse, d.qfrc_gravcomp   # views, bound once
+        act_gc = self._actuator_gravcomp
         for i in range(q.shape[0]):
             dq[:] = q[i]
             dv[:] = v[i]
             da[:] = acc[i]
             inverse(model, d)
             out[i] = f
+            if act_gc is not None:    # gravity compensation the actuators carry is not B u
+                out[i] -= gc * act_gc
         return torch.from_numpy(out).reshape(k, T, self.nv)
 
     def recover(self, traj_or_qpos, qvel: Optional[torch.Tensor] = None, residual: bool = False):

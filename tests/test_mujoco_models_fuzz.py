@@ -1,0 +1,44 @@
+"""Models and inputs the shipped examples never use: each either works exactly (noise recovered
+from the states to round-off) or is refused in one line naming the feature."""
+
+import pytest
+import torch
+
+from nmdp_torch.errors import UserError
+from nmdp_torch.problems.mujoco_nmdp import MuJoCoNMDP, load_mjcf
+
+torch.set_num_threads(1)
+D = torch.float64
+
+ARM = """
+<mujoco><option timestep="0.01" {option}/>
+<worldbody><body name="l1" pos="0 0 1" {body}><joint name="j1" type="hinge" axis="0 1 0" {joint}/>
+<geom type="capsule" fromto="0 0 0 0 0 -.5" size=".05" contype="0" conaffinity="0"/>
+<body name="l2" pos="0 0 -.5" {body}><joint name="j2" type="hinge" axis="0 1 0" {joint}/>
+<geom type="capsule" fromto="0 0 0 0 0 -.5" size=".05" contype="0" conaffinity="0"/></body></body></worldbody>
+<actuator>{actuators}</actuator></mujoco>"""
+MOTORS = '<motor joint="j1" ctrlrange="-5 5"/><motor joint="j2" ctrlrange="-5 5"/>'
+
+
+def arm(tmp_path, name="arm", option="", body="", joint="", actuators=MOTORS, horizon=20, sigma=0.5):
+    path = tmp_path / f"{name}.xml"
+    path.write_text(ARM.format(option=option, body=body, joint=joint, actuators=actuators))
+    cost = lambda q, v, u: (q ** 2).sum(-1) + 0.01 * (u ** 2).sum(-1)
+    return MuJoCoNMDP(load_mjcf(str(path)), cost, horizon=horizon, sigma=sigma)
+
+
+def recovery_error(p, k=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    noise = p.sample_noise(g, k)
+    traj = p.rollout(lambda s, t: p.squash(2 * torch.sin(s[:, :p.m])), noise)
+    return float((p.recover_noise(traj) - noise).abs().max())
+
+
+@pytest.mark.parametrize("option", ["", 'integrator="RK4"', 'integrator="implicitfast"'])
+@pytest.mark.parametrize("limited", [False, True])
+def test_gravity_compensation_carried_by_the_actuators_is_not_mistaken_for_input(tmp_path, option, limited):
+    # actuatorgravcomp: MuJoCo adds the compensation to qfrc_actuator, so inverse dynamics saw it as
+    # B u and the "exact" recovery was off by the compensation (2.2 in ε, silently)
+    joint = 'actuatorgravcomp="true"' + (' range="-1 1"' if limited else "")
+    p = arm(tmp_path, option=option, body='gravcomp="1"', joint=joint)
+    assert recovery_error(p) < 1e-9
