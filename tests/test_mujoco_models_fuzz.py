@@ -42,3 +42,24 @@ def test_gravity_compensation_carried_by_the_actuators_is_not_mistaken_for_input
     joint = 'actuatorgravcomp="true"' + (' range="-1 1"' if limited else "")
     p = arm(tmp_path, option=option, body='gravcomp="1"', joint=joint)
     assert recovery_error(p) < 1e-9
+
+
+SLEEPY = """
+<mujoco><option timestep="0.01"><flag sleep="enable"/></option><worldbody><geom type="plane" size="5 5 .1"/>
+<body pos="0 0 .1"><joint name="x" type="slide" axis="1 0 0"/><geom type="sphere" size=".1" mass="1"/></body>
+<body name="resting" pos="1 0 .1"><joint name="y" type="slide" axis="1 0 0"/><geom type="sphere" size=".1" mass="1"/></body>
+</worldbody><actuator><motor joint="x" ctrlrange="-1 1"/></actuator></mujoco>"""
+
+
+def test_a_model_whose_bodies_may_fall_asleep_is_refused_in_one_line(tmp_path):
+    # MuJoCo's sleeping freezes a body at rest (measured: the unactuated ball sleeps after ~300 steps)
+    # and keeps that outside qpos/qvel; an actuated body whose sleep is allowed ignores its input
+    path = tmp_path / "sleepy.xml"
+    path.write_text(SLEEPY)
+    with pytest.raises(UserError, match=r"sleeping is enabled .* body resting may fall asleep") as e:
+        MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=5)
+    assert "\n" not in str(e.value)
+    # where no tree may sleep (an actuated one, MuJoCo's default policy) the flag is harmless
+    path.write_text(SLEEPY.replace('<body name="resting"', '<body name="resting" sleep="never"'))
+    p = MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=20)
+    assert recovery_error(p) < 1e-9

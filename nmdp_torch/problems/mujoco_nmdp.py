@@ -32,7 +32,8 @@ The world (``problem=mujoco``, and the shipped configs ``problem=pendulum|cartpo
 
 What cannot be recovered is refused with one line (:func:`check_model`): ball and free joints
 (quaternion states), actuators with activation dynamics or plugins (a state the trajectory does
-not show), no-slip post-processing (not invertible), more actuators than degrees of freedom.
+not show), no-slip post-processing (not invertible), bodies that may fall asleep (MuJoCo's sleeping
+freezes them, a hidden state), more actuators than degrees of freedom.
 
 log Π_θ(x'|x) is written as the Gaussian log-density of the recovered ε; the Jacobian
 |∂ε/∂x'| of the change of variables depends on (x, x') only, never on θ, so it is left out
@@ -144,6 +145,17 @@ def check_model(model: mujoco.MjModel) -> None:
                         f"next state, so the noise cannot be recovered (remove actuatorfrclimited)")
     if model.na or model.nplugin:
         raise UserError("problem.model: activation or plugin states are not supported")
+    if model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP:
+        may_sleep = np.isin(model.tree_sleep_policy, [int(mujoco.mjtSleepPolicy.mjSLEEP_AUTO_ALLOWED),
+                                                      int(mujoco.mjtSleepPolicy.mjSLEEP_ALLOWED),
+                                                      int(mujoco.mjtSleepPolicy.mjSLEEP_INIT)])
+        if may_sleep.any():
+            tree = int(np.flatnonzero(may_sleep)[0])
+            body = _name(model, mujoco.mjtObj.mjOBJ_BODY, int(np.flatnonzero(model.body_treeid == tree)[0]))
+            raise UserError(f"problem.model: sleeping is enabled (<flag sleep=\"enable\"/>) and body {body} may "
+                            f"fall asleep: a sleeping body is frozen (its actuators and the noise do not move it) "
+                            f"and its sleep is a state the trajectory does not show, so the noise cannot be "
+                            f"recovered; remove the sleep flag")
     if model.opt.noslip_iterations > 0:
         raise UserError("problem.model: noslip_iterations > 0: the no-slip post-processing makes the step "
                         "not invertible in the input; set it to 0")
