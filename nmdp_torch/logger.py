@@ -98,10 +98,14 @@ class RunLogger:
         for name in sorted(os.listdir(old)):
             if not name.startswith("events.out.tfevents."):
                 continue
-            for event in EventFileLoader(os.path.join(old, name)).Load():
-                if event.HasField("summary") and 0 < event.step <= self.start_step:
-                    self.writer.file_writer.add_event(event)
-                    copied += 1
+            try:
+                for event in EventFileLoader(os.path.join(old, name)).Load():
+                    if event.HasField("summary") and 0 < event.step <= self.start_step:
+                        self.writer.file_writer.add_event(event)
+                        copied += 1
+            except OSError as e:     # a damaged old run folder costs its curve, not the resumed run
+                say(f"note: the old run's TensorBoard file {name} cannot be read ({e.strerror or e}); "
+                    f"its scalars are not copied")
         return copied
 
     def log(self, scalars: dict[str, float], step: int, total: int | None = None) -> None:

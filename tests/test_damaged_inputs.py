@@ -338,3 +338,20 @@ def test_a_user_function_non_finite_at_the_start_state_names_the_state():
     q, v, u = (torch.zeros(2, 3, k, dtype=torch.float64) for k in (2, 2, 1))
     with pytest.raises(UserError, match=r"problem.cost returned nan at the start state at qpos=\[0.0, 0.0\]"):
         check_user_function("problem.cost", lambda q, v, u: q.sum(-1) / 0.0 * 0.0, (q, v, u))
+
+
+def test_a_resumed_run_survives_an_unreadable_tensorboard_file_in_the_old_folder(tmp_path, capsys):
+    # resume copies the old run's curve; an event file that cannot be opened (here a directory of
+    # that name) ended the resumed run in an IsADirectoryError traceback
+    from torch.utils.tensorboard import SummaryWriter
+
+    from nmdp_torch.logger import RunLogger
+    old = tmp_path / "old"
+    w = SummaryWriter(str(old / "tensorboard"))
+    for step in (1, 2, 3):
+        w.add_scalar("objective", float(step), step)
+    w.close()
+    (old / "tensorboard" / "events.out.tfevents.0.broken").mkdir()
+    log = RunLogger(str(tmp_path / "new"), start_step=2, progress=False)
+    assert log.continue_from(str(old)) == 2              # the readable file's steps 1 and 2
+    assert "events.out.tfevents.0.broken cannot be read" in capsys.readouterr().err
