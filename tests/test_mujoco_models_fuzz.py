@@ -63,3 +63,24 @@ def test_a_model_whose_bodies_may_fall_asleep_is_refused_in_one_line(tmp_path):
     path.write_text(SLEEPY.replace('<body name="resting"', '<body name="resting" sleep="never"'))
     p = MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=20)
     assert recovery_error(p) < 1e-9
+
+
+def test_u_max_bounds_the_linear_command_of_a_user_model(tmp_path):
+    # problem.u_max was read only by the tanh actuator: with the linear one it was ignored, so a
+    # model without ctrlrange stayed unbounded (and PPO's error, which suggests problem.u_max, stuck)
+    from omegaconf import OmegaConf
+
+    from nmdp_torch.config.problems import MuJoCoProblemConfig
+    from nmdp_torch.problems.mujoco_nmdp import build_mujoco_problem
+    path = tmp_path / "free.xml"
+    path.write_text(ARM.format(option="", body="", joint="", actuators='<motor joint="j1"/><motor joint="j2"/>'))
+    costs = tmp_path / "costs.py"
+    costs.write_text("def c(qpos, qvel, ctrl):\n    return (ctrl ** 2).sum(-1)\n")
+    cfg = OmegaConf.merge(OmegaConf.structured(MuJoCoProblemConfig),
+                          {"model": str(path), "cost": f"{costs}:c", "horizon": 5})
+    assert torch.isinf(build_mujoco_problem(cfg).ctrl_high).all()
+    p = build_mujoco_problem(OmegaConf.merge(cfg, {"u_max": [2.0, 0.5]}))
+    assert p.ctrl_high.tolist() == [2.0, 0.5] and p.ctrl_low.tolist() == [-2.0, -0.5] and p.u_max is None
+    assert p.squash(torch.tensor([[100.0, -100.0]], dtype=D)).tolist() == [[2.0, -0.5]]
+    t = build_mujoco_problem(OmegaConf.merge(cfg, {"u_max": 3.0, "actuator": "tanh"}))
+    assert t.u_max.tolist() == [3.0, 3.0] and torch.isinf(t.ctrl_high).all()    # tanh: the saturation

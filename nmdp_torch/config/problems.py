@@ -118,7 +118,8 @@ class MuJoCoProblemConfig:
     init_qpos: Optional[List[float]] = None   # start state (default: the model's qpos0) ...
     init_qvel: Optional[List[float]] = None   # ... and velocity (default: zero)
     actuator: Actuator = Actuator.linear
-    u_max: Any = None                     # actuator=tanh: the saturation (default: the ctrlrange bound)
+    u_max: Any = None                     # linear: the command bound |u_c| <= u_max (default: ctrlrange);
+                                          # tanh: the saturation (default: the ctrlrange bound)
     dt: Optional[float] = None            # override the model's timestep
     nthread: int = 0                      # MuJoCo rollout threads (0: the calling thread)
 

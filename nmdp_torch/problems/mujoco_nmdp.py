@@ -948,10 +948,15 @@ def build_mujoco_problem(cfg) -> MuJoCoNMDP:
     terminal = None if cfg.terminal_cost is None else load_function(cfg.terminal_cost, "problem.terminal_cost")
     model = load_mjcf(str(cfg.model))
     name = os.path.splitext(os.path.basename(str(cfg.model)))[0]
+    actuator, u_max = str(value(cfg.actuator)), _opt_list(cfg.u_max)
+    # u_max: the tanh actuator's saturation; with the linear actuator the command's bound |u_c| ≤ u_max
+    # (in place of the ctrlrange), as on the pendulum (it was ignored there)
+    linear = actuator == "linear"
     return MuJoCoNMDP(model, cost, horizon=int(cfg.horizon), sigma=_opt_list(cfg.sigma),
                       terminal_cost=terminal, init_qpos=_opt_list(cfg.init_qpos),
-                      init_qvel=_opt_list(cfg.init_qvel), actuator=str(value(cfg.actuator)),
-                      u_max=_opt_list(cfg.u_max), dt=cfg.dt, nthread=int(cfg.nthread),
+                      init_qvel=_opt_list(cfg.init_qvel), actuator=actuator,
+                      u_max=None if linear else u_max, command_bound=u_max if linear else None,
+                      dt=cfg.dt, nthread=int(cfg.nthread),
                       name=str(cfg.name), model_name=name,
                       cost_name=f"{cfg.cost}|{cfg.terminal_cost}" if cfg.terminal_cost else str(cfg.cost))
 
