@@ -36,7 +36,7 @@ def recovery_error(p, k=8, seed=0):
 
 @pytest.mark.parametrize("option", ["", 'integrator="RK4"', 'integrator="implicitfast"'])
 @pytest.mark.parametrize("limited", [False, True])
-def test_gravity_compensation_carried_by_the_actuators_is_not_mistaken_for_input(tmp_path, option, limited):
+def test_gravity_compensation_carried_by_the_actuators_is_not_counted_as_input(tmp_path, option, limited):
     # actuatorgravcomp: MuJoCo adds the compensation to qfrc_actuator, so inverse dynamics saw it as
     # B u and the "exact" recovery was off by the compensation (2.2 in ε, silently)
     joint = 'actuatorgravcomp="true"' + (' range="-1 1"' if limited else "")
@@ -84,3 +84,21 @@ def test_u_max_bounds_the_linear_command_of_a_user_model(tmp_path):
     assert p.squash(torch.tensor([[100.0, -100.0]], dtype=D)).tolist() == [[2.0, -0.5]]
     t = build_mujoco_problem(OmegaConf.merge(cfg, {"u_max": 3.0, "actuator": "tanh"}))
     assert t.u_max.tolist() == [3.0, 3.0] and torch.isinf(t.ctrl_high).all()    # tanh: the saturation
+
+
+@pytest.mark.parametrize("transmission", ["joint", "jointinparent"])
+def test_a_hinge_under_a_position_servo_is_not_wrapped_whatever_its_transmission(tmp_path, transmission):
+    # a servo's force kp (ctrl − q) is not 2π-periodic in q; with jointinparent (for a hinge the
+    # same transmission as joint) the hinge was taken for periodic, so the LMDP wrapped it into
+    # [−π, π) and the next step saw a force 2π·kp off: a silently wrong transition
+    from nmdp_torch.problems.mujoco_lmdp import MuJoCoLMDP
+    path = tmp_path / "servo.xml"
+    path.write_text(ARM.format(option="", body="", joint="", actuators=f'<position {transmission}="j1" kp="20"/>'
+                                                                     '<motor joint="j2"/>'))
+    lmdp = MuJoCoLMDP(load_mjcf(str(path)), lambda q, v: (q ** 2).sum(-1), sigma0=0.5)
+    assert lmdp.hinge.tolist() == [False, True, False, False]      # (j1, j2, their velocities)
+    x = torch.tensor([[3.0, 0.2, 0.0, 0.0]], dtype=D)
+    shifted = x + torch.tensor([[2 * torch.pi, 2 * torch.pi, 0, 0]], dtype=D)
+    a, b = lmdp._raw_step(x, torch.zeros(1, 2, dtype=D)), lmdp._raw_step(shifted, torch.zeros(1, 2, dtype=D))
+    assert (a[0, 2] - b[0, 2]).abs() > 1.0 and (a[0, 3] - b[0, 3]).abs() > 1e-3   # j1 is not periodic ...
+    assert torch.allclose(lmdp.wrap(lmdp.step(x, torch.zeros(1, 2, dtype=D))), lmdp.step(x, torch.zeros(1, 2, dtype=D)))

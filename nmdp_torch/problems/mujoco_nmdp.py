@@ -502,8 +502,9 @@ class MuJoCoNMDP:
         for w in range(model.nwrap):
             if model.wrap_type[w] == mujoco.mjtWrap.mjWRAP_JOINT:
                 coupled.add(int(model.wrap_objid[w]))
+        on_joint = (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT))  # the same for a hinge
         for a in range(model.nu):
-            if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT and (
+            if int(model.actuator_trntype[a]) in on_joint and (
                     model.actuator_biasprm[a, 1] != 0 or model.actuator_gainprm[a, 1] != 0):
                 coupled.add(int(model.actuator_trnid[a, 0]))
         mask = torch.zeros(self.nq, dtype=torch.bool)
