@@ -102,3 +102,17 @@ def test_a_hinge_under_a_position_servo_is_not_wrapped_whatever_its_transmission
     a, b = lmdp._raw_step(x, torch.zeros(1, 2, dtype=D)), lmdp._raw_step(shifted, torch.zeros(1, 2, dtype=D))
     assert (a[0, 2] - b[0, 2]).abs() > 1.0 and (a[0, 3] - b[0, 3]).abs() > 1e-3   # j1 is not periodic ...
     assert torch.allclose(lmdp.wrap(lmdp.step(x, torch.zeros(1, 2, dtype=D))), lmdp.step(x, torch.zeros(1, 2, dtype=D)))
+
+
+@pytest.mark.parametrize("option, actuators, why", [
+    ('actuatorgroupdisable="1"', '<motor joint="j1" group="1"/><motor joint="j2"/>',
+     "its group 1 is disabled by the option actuatorgroupdisable"),
+    ("><flag actuation=\"disable\"/></option><option", MOTORS, 'the model disables actuation'),
+    ("", '<damper joint="j1" kv="1" ctrlrange="0 1"/><motor joint="j2"/>', "its gain is zero at rest"),
+    ("", '<motor joint="j1" gear="0"/><motor joint="j2"/>', "zero gear or moment arm"),
+])
+def test_an_actuator_without_force_says_why(tmp_path, option, actuators, why):
+    # all four said "zero gear or moment arm", which a disabled group or flag, or a damper, is not
+    with pytest.raises(UserError, match=r"actuator #0 exerts no force at qpos0 \(" + why) as e:
+        arm(tmp_path, option=option, actuators=actuators)
+    assert "\n" not in str(e.value)

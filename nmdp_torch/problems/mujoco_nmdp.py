@@ -531,13 +531,24 @@ class MuJoCoNMDP:
                             "the states (each actuator must move the joints in its own direction)")
         return torch.tensor(B, dtype=D)
 
+    def _why_no_force(self, a: int) -> str:
+        model = self.model
+        if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_ACTUATION:
+            return 'the model disables actuation: <flag actuation="disable"/>'
+        group = int(model.actuator_group[a])
+        if 0 <= group < 31 and model.opt.disableactuator & (1 << group):
+            return f"its group {group} is disabled by the option actuatorgroupdisable"
+        if model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_AFFINE and model.actuator_gainprm[a, 0] == 0:
+            return "its gain is zero at rest: gainprm[0] = 0, e.g. a damper"
+        return "zero gear or moment arm"
+
     def _rank_deficiency(self, B: np.ndarray) -> str:
         """Which actuators make B (nv, m) rank-deficient, in words."""
         name = lambda a: _name(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)   # noqa: E731
         scale = max(float(np.abs(B).max()), 1e-300)
         for a in range(self.m):
             if np.abs(B[:, a]).max() <= 1e-12 * scale:
-                return f"actuator {name(a)} exerts no force at qpos0 (zero gear or moment arm)"
+                return f"actuator {name(a)} exerts no force at qpos0 ({self._why_no_force(a)})"
         for a in range(1, self.m):
             if np.linalg.matrix_rank(B[:, :a + 1]) <= a:
                 others = [name(b) for b in range(a)
