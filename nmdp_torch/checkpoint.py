@@ -69,8 +69,21 @@ def save_checkpoint(path: str, payload: dict[str, Any]) -> None:
     atomic_write(path, lambda f: torch.save(payload, f))
 
 
+def checkpoint_path(path: str) -> str:
+    """``path`` itself, or for a run folder the ``checkpoint.pt`` in it (``evaluate.py
+    checkpoint=RUN_DIR``, ``train.py resume=RUN_DIR``)."""
+    path = os.path.expanduser(str(path))
+    if os.path.isdir(path):
+        inner = os.path.join(path, "checkpoint.pt")
+        if not os.path.isfile(inner):
+            raise UserError(f"{path} is a folder without a checkpoint.pt: give a checkpoint file or a run folder "
+                            f"that has one")
+        return inner
+    return path
+
+
 def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    path = os.path.expanduser(path)
+    path = checkpoint_path(path)
     if not os.path.isfile(path):
         raise UserError(f"checkpoint not found: {path}")
     foreign = f"{path}: not a checkpoint written by this program"

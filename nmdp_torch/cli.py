@@ -12,7 +12,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from . import config, distributed
-from .checkpoint import load_checkpoint, write_json
+from .checkpoint import checkpoint_path, load_checkpoint, write_json
 from .config.validate import GROUPS, validate
 from .errors import NonFiniteError, StateMismatchError, UserError
 from .exact.evaluation import NumericalError
@@ -214,8 +214,9 @@ def run_train(cfg: DictConfig) -> dict:
         # train.py put the checkpoint's overrides first (resume_argv), so cfg is the resumed run's
         overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]
         overrides = _absolute_user_files(cfg, overrides)
-        if cfg.resume:
-            ckpt = load_checkpoint(cfg.resume)
+        resume = checkpoint_path(cfg.resume) if cfg.resume else None      # a run folder: its checkpoint.pt
+        if resume:
+            ckpt = load_checkpoint(resume)
             _check_same_groups(cfg, OmegaConf.create(ckpt["config"]))
         _setup(cfg)
         trainer = build_trainer(cfg, run_dir)      # builds and validates the problem
@@ -234,11 +235,11 @@ def run_train(cfg: DictConfig) -> dict:
                                 f"trainer these settings build ({e.detail}); a resumed run keeps the settings its "
                                 f"state was built with (the model, the policy's size): drop the ones that "
                                 f"change it") from None
-            trainer.resumed_from = str(cfg.resume)
+            trainer.resumed_from = resume
         if distributed.is_main():
             say(f"run dir: {run_dir}")
             if ckpt is not None:
-                say(f"resumed from {cfg.resume} at iteration {trainer.iteration}")
+                say(f"resumed from {resume} at iteration {trainer.iteration}")
         metrics = trainer.fit()
         report(trainer, metrics)
         return metrics
@@ -249,7 +250,8 @@ def run_evaluate(cfg: DictConfig) -> dict:
 
     with user_errors(_run_dir()):
         validate(cfg)
-        ckpt = load_checkpoint(cfg.checkpoint)
+        path = checkpoint_path(cfg.checkpoint)      # a run folder: its checkpoint.pt
+        ckpt = load_checkpoint(path)
         train_cfg = OmegaConf.create(ckpt["config"])
         train_cfg.device = cfg.device              # evaluate.py's device, checked by the trainer
         torch.set_num_threads(max(1, int(cfg.num_threads)))
@@ -258,7 +260,7 @@ def run_evaluate(cfg: DictConfig) -> dict:
         trainer = build_trainer(train_cfg, out_dir)
         trainer.restore(ckpt)
         metrics = trainer.evaluate(cfg, out_dir)
-        metrics = {"checkpoint": os.path.abspath(cfg.checkpoint), "iteration": trainer.iteration, **metrics}
+        metrics = {"checkpoint": os.path.abspath(path), "iteration": trainer.iteration, **metrics}
         path = os.path.join(out_dir, "metrics.json")
         write_json(path, metrics)
         for k, v in metrics.items():

@@ -355,3 +355,22 @@ def test_a_resumed_run_survives_an_unreadable_tensorboard_file_in_the_old_folder
     log = RunLogger(str(tmp_path / "new"), start_step=2, progress=False)
     assert log.continue_from(str(old)) == 2              # the readable file's steps 1 and 2
     assert "events.out.tfevents.0.broken cannot be read" in capsys.readouterr().err
+
+
+def test_a_run_folder_stands_for_its_checkpoint_in_evaluate_and_resume(good_checkpoint, tmp_path):
+    # "checkpoint not found: RUN_DIR" was all a run folder got; a folder without one is one line
+    import json
+
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    run = good_checkpoint.parent
+    r = run_cli("evaluate.py", f"checkpoint={run}", "num_rollouts=20", "hydra.run.dir=ev", cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["checkpoint"] == str(good_checkpoint)
+    r = run_cli("train.py", f"resume={run}", "algo.iterations=3", "hydra.run.dir=res", cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    steps = {e.step for f in (tmp_path / "res" / "tensorboard").iterdir()
+             for e in EventFileLoader(str(f)).Load() if e.HasField("summary")}
+    assert steps == {1, 2, 3}                         # the old run's curve was found beside its checkpoint
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="empty is a folder without a checkpoint.pt: give a checkpoint file or a run"):
+        load_checkpoint(str(tmp_path / "empty"))
