@@ -118,6 +118,12 @@ def _one_line_composition_error(e: BaseException, overrides: list[str], conf: st
             if ln and "HYDRA_FULL_ERROR" not in ln and ln not in lines and not ln.startswith("object_type="):
                 lines.append(ln)
     msg = "; ".join(lines) or type(e).__name__
+    if "override_grammar" in msg:      # Hydra's parser: name the override and how to quote it
+        bad = _unparsable(overrides)
+        if bad:
+            key, _, value = bad.partition("=")
+            msg = (f"cannot parse the override {bad!r} ({msg.split('; See ')[0]}): quote a value with special "
+                   f"characters, e.g. '{key}=\"{value}\"'")
     # a problem config's algo settings (float32 for pendulum_lmdp) belong to its own algorithm
     m = re.search(r"In 'problem/(\w+)'.*Key '(\w+)' not in '(\w+)'", msg)
     yaml = os.path.join(conf, "problem", f"{m.group(1)}.yaml") if m else ""
@@ -129,6 +135,18 @@ def _one_line_composition_error(e: BaseException, overrides: list[str], conf: st
             msg = (f"problem={m.group(1)} sets algo.{m.group(2)} for its own algorithm algo={default.group(1)}, "
                    f"which algo={chosen[-1] if chosen else '...'} does not have ({msg})")
     return msg
+
+
+def _unparsable(overrides: list[str]) -> str | None:
+    """The first override Hydra's grammar cannot parse, if one can be found."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    parser = OverridesParser.create()
+    for o in overrides:
+        try:
+            parser.parse_override(o)
+        except Exception:
+            return o
+    return None
 
 
 def resume_argv(argv: list[str]) -> list[str]:

@@ -374,3 +374,19 @@ def test_a_run_folder_stands_for_its_checkpoint_in_evaluate_and_resume(good_chec
     (tmp_path / "empty").mkdir()
     with pytest.raises(UserError, match="empty is a folder without a checkpoint.pt: give a checkpoint file or a run"):
         load_checkpoint(str(tmp_path / "empty"))
+
+
+@pytest.mark.parametrize("override", ["problem.model=~/robot.xml", "problem.model=a(b).xml"])
+def test_an_override_hydra_cannot_parse_is_named_with_how_to_quote_it(override, capsys):
+    # Hydra said only "LexerNoViableAltException: ..." or "mismatched input '.' expecting <EOF>"
+    import os
+
+    from nmdp_torch.cli import check_composes
+    train = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "train.py")
+    with pytest.raises(SystemExit) as e:
+        check_composes([train, "problem=mujoco", override, "problem.cost=c.py:f"], "train")
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    key, value = override.split("=")
+    assert err.startswith(f"error: cannot parse the override '{override}' (") and "\n" not in err
+    assert err.endswith(f"""quote a value with special characters, e.g. '{key}="{value}"'""")
