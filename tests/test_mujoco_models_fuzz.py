@@ -116,3 +116,10 @@ def test_an_actuator_without_force_says_why(tmp_path, option, actuators, why):
     with pytest.raises(UserError, match=r"actuator #0 exerts no force at qpos0 \(" + why) as e:
         arm(tmp_path, option=option, actuators=actuators)
     assert "\n" not in str(e.value)
+
+
+def test_a_model_path_that_is_a_folder_says_so(tmp_path):
+    (tmp_path / "robot.xml").mkdir()        # it said "no MJCF file", which reads as a wrong path
+    for where in (tmp_path, tmp_path / "robot.xml"):
+        with pytest.raises(UserError, match=r"problem.model: '.*' is a folder, not an MJCF file"):
+            load_mjcf(str(where))

@@ -91,6 +91,8 @@ def load_mjcf(model: str) -> mujoco.MjModel:
     """An MjModel from an MJCF path or a shipped model name, or a one-line :class:`UserError`."""
     path = shipped_model_path(model) if os.sep not in model and not model.endswith(".xml") else None
     path = path or os.path.expanduser(model)
+    if os.path.isdir(path):
+        raise UserError(f"problem.model: {model!r} is a folder, not an MJCF file (give the path of its .xml)")
     if not os.path.isfile(path):
         raise UserError(f"problem.model: no MJCF file {model!r} (give a path to an .xml or a shipped "
                         f"model: {', '.join(shipped_models())})")
