@@ -123,3 +123,17 @@ def test_a_model_path_that_is_a_folder_says_so(tmp_path):
     for where in (tmp_path, tmp_path / "robot.xml"):
         with pytest.raises(UserError, match=r"problem.model: '.*' is a folder, not an MJCF file"):
             load_mjcf(str(where))
+
+
+def test_a_compiler_warning_is_one_line_and_leaves_no_log_file(tmp_path, capfd, monkeypatch):
+    # dm_control's cheetah uses the deprecated settotalmass: MuJoCo printed "WARNING: ..." and a blank
+    # line on stdout and appended it to MUJOCO_LOG.TXT in the working directory
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "heavy.xml"
+    path.write_text(ARM.format(option="", body="", joint="", actuators=MOTORS).replace(
+        "<mujoco>", '<mujoco><compiler settotalmass="3"/>'))
+    model = load_mjcf(str(path))
+    assert abs(model.body_subtreemass[0] - 3) < 1e-12
+    out, err = capfd.readouterr()
+    assert "WARNING" not in out and not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert [ln for ln in err.splitlines() if "settotalmass" in ln][0].startswith("MuJoCo warning: compiler attribute")

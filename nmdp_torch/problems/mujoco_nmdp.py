@@ -97,7 +97,10 @@ def load_mjcf(model: str) -> mujoco.MjModel:
         raise UserError(f"problem.model: no MJCF file {model!r} (give a path to an .xml or a shipped "
                         f"model: {', '.join(shipped_models())})")
     try:
-        return mujoco.MjModel.from_xml_path(path)
+        with MuJoCoWarnings() as said:   # the compiler's (a deprecated attribute): one line each, not a page
+            model = mujoco.MjModel.from_xml_path(path)
+        said.say_new()
+        return model
     except Exception as e:  # MuJoCo's parser: ValueError with a multi-line message
         # MuJoCo's parse errors say where on their second line ("XML parse error 6:" / "... Line number=3")
         lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
