@@ -137,3 +137,13 @@ def test_a_compiler_warning_is_one_line_and_leaves_no_log_file(tmp_path, capfd, 
     out, err = capfd.readouterr()
     assert "WARNING" not in out and not (tmp_path / "MUJOCO_LOG.TXT").exists()
     assert [ln for ln in err.splitlines() if "settotalmass" in ln][0].startswith("MuJoCo warning: compiler attribute")
+
+
+def test_an_actuator_with_a_delay_is_refused_by_name(tmp_path):
+    # MuJoCo 3.4+'s actuator delay applies an earlier input from a history buffer; it was refused by
+    # accident, as "exerts no force at qpos0 (zero gear ...)", since B is read off one forward pass
+    with pytest.raises(UserError, match=r"actuator #0 delays its input by 0.02 s: .* history buffer") as e:
+        arm(tmp_path, actuators='<motor joint="j1" delay="0.02" nsample="3"/><motor joint="j2"/>')
+    assert "\n" not in str(e.value)
+    # a history buffer without delay applies the current input
+    assert recovery_error(arm(tmp_path, actuators='<motor joint="j1" nsample="3"/><motor joint="j2"/>')) < 1e-12

@@ -134,6 +134,11 @@ def check_model(model: mujoco.MjModel) -> None:
         if model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE:
             raise UserError(f"problem.model: actuator {name} has activation dynamics (a state the "
                             f"trajectory does not show): not supported")
+        delay = getattr(model, "actuator_delay", None)
+        if delay is not None and delay[a] > 0:
+            raise UserError(f"problem.model: actuator {name} delays its input by {float(delay[a]):g} s: the input that "
+                            f"moves the state is an earlier one, kept in a history buffer the trajectory does not "
+                            f"show, so the noise cannot be recovered (remove delay)")
         if model.actuator_plugin[a] >= 0:
             raise UserError(f"problem.model: actuator {name} is a plugin: not supported")
         if model.actuator_forcelimited[a]:
