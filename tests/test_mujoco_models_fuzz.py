@@ -147,3 +147,18 @@ def test_an_actuator_with_a_delay_is_refused_by_name(tmp_path):
     assert "\n" not in str(e.value)
     # a history buffer without delay applies the current input
     assert recovery_error(arm(tmp_path, actuators='<motor joint="j1" nsample="3"/><motor joint="j2"/>')) < 1e-12
+
+
+def test_a_dc_motor_without_inductance_has_no_activation_and_is_recovered_exactly(tmp_path):
+    # its dynamics type is dcmotor but it keeps no state (na = 0): it was refused as having
+    # "activation dynamics (a state the trajectory does not show)"; its back-EMF makes the force
+    # velocity-dependent, which the verified recovery inverts
+    from nmdp_torch.problems.mujoco_lmdp import MuJoCoLMDP
+    dc = '<dcmotor joint="j1" motorconst="1" resistance="2"/><motor joint="j2"/>'
+    p = arm(tmp_path, actuators=dc)
+    assert p.model.na == 0 and not p.exact_inverse
+    assert recovery_error(p) < 1e-9
+    lmdp = MuJoCoLMDP(p.model, lambda q, v: (q ** 2).sum(-1), sigma0=0.5)
+    assert lmdp.candidate_step.reason is not None                  # not affine in the input: full steps
+    with pytest.raises(UserError, match="actuator #0 has activation dynamics"):     # with inductance it has
+        arm(tmp_path, actuators=dc.replace('resistance="2"', 'resistance="2" inductance="0.01"'))

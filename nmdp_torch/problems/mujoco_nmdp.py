@@ -131,7 +131,7 @@ def check_model(model: mujoco.MjModel) -> None:
                         f"cannot be recovered from the states")
     for a in range(model.nu):
         name = _name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)
-        if model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE:
+        if model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE and model.actuator_actnum[a] > 0:
             raise UserError(f"problem.model: actuator {name} has activation dynamics (a state the "
                             f"trajectory does not show): not supported")
         delay = getattr(model, "actuator_delay", None)
