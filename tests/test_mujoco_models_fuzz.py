@@ -162,3 +162,25 @@ def test_a_dc_motor_without_inductance_has_no_activation_and_is_recovered_exactl
     assert lmdp.candidate_step.reason is not None                  # not affine in the input: full steps
     with pytest.raises(UserError, match="actuator #0 has activation dynamics"):     # with inductance it has
         arm(tmp_path, actuators=dc.replace('resistance="2"', 'resistance="2" inductance="0.01"'))
+
+
+SLIDES = """<mujoco><option timestep="0.02" gravity="0 0 0"/><worldbody><body>
+<joint name="x" type="slide" axis="1 0 0"/><joint name="y" type="slide" axis="0 1 0"/>
+<joint name="z" type="slide" axis="0 0 1"/><geom type="sphere" size=".1" mass="1"/></body></worldbody>
+<actuator><motor joint="x"/><motor joint="y"/><motor joint="z"/></actuator></mujoco>"""
+
+
+@pytest.mark.parametrize("override, line", [
+    ("algo.eval_scheme=cells", "error: algo.eval_scheme=cells is for at most 2 actuators (this model has 3): use random"),
+    ("algo.eval_kl_nodes=10", "error: algo.eval_kl_nodes=10: the gauss_hermite scheme is a tensor product over "
+                              "the 3 actuators, so M must be k^3 (e.g. 8 or 27)"),
+])
+def test_final_evaluation_settings_that_cannot_run_are_refused_before_training(tmp_path, override, line):
+    # they passed until the final evaluation, after the whole training run
+    from conftest import run_cli
+    (tmp_path / "slides.xml").write_text(SLIDES)
+    (tmp_path / "q.py").write_text("def q(qpos, qvel):\n    return (qpos ** 2).sum(-1)\n")
+    r = run_cli("train.py", "problem=mujoco_lmdp", "problem.model=slides.xml", "problem.q=q.py:q", override,
+                "algo.iterations=1", "algo.num_trajectories=2", "algo.horizon=3", "hydra.run.dir=run", cwd=str(tmp_path))
+    assert r.returncode == 2 and r.stderr.strip() == line, r.stderr
+    assert not (tmp_path / "run").exists()

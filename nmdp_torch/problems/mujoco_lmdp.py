@@ -54,14 +54,15 @@ from .successors import Successors
 D = torch.float64
 
 
-def tensor_size(M: int, m: int, scheme: str) -> int:
-    """k with k^m = M (the nodes per actuator of a tensor-product scheme), or a one-line error."""
+def tensor_size(M: int, m: int, scheme: str, key: str = "algo.candidates") -> int:
+    """k with k^m = M (the nodes per actuator of a tensor-product scheme), or a one-line error
+    naming the config ``key`` that set M."""
     k = int(round(M ** (1.0 / m)))
     for c in (k - 1, k, k + 1):
         if c >= 1 and c ** m == M:
             return c
     near = max(1, k) ** m
-    raise ConfigError(f"algo.candidates={M}: the {scheme} scheme is a tensor product over the {m} actuators, "
+    raise ConfigError(f"{key}={M}: the {scheme} scheme is a tensor product over the {m} actuators, "
                       f"so M must be k^{m} (e.g. {near} or {(max(1, k) + 1) ** m})")
 
 
@@ -176,25 +177,36 @@ class MuJoCoLMDP:
         return self.start.expand(num, self.n).clone()
 
     # ------------------------------------------------------------------ candidates
-    def noise_nodes(self, scheme: str, M: int, num: int,
-                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Actuator noise values (num, M, m) and their log base weights (num, M)."""
+    def noise_nodes(self, scheme: str, M: int, num: int, generator: torch.Generator | None = None,
+                    keys: tuple[str, str] = ("algo.candidate_scheme", "algo.candidates")
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Actuator noise values (num, M, m) and their log base weights (num, M); ``keys``: the
+        config keys of the scheme and of M, named in the errors."""
+        scheme_key, count_key = keys
         if M < 1:
-            raise ConfigError(f"algo.candidates must be >= 1, got {M}")
+            raise ConfigError(f"{count_key} must be >= 1, got {M}")
         m, std = self.m, self.noise_std
         if scheme == "random":
             eps = torch.randn(num, M, m, generator=generator, dtype=D) * std
             return eps, torch.full((num, M), -math.log(M), dtype=D)
         if scheme == "gauss_hermite":
-            x, log_w = tensor_nodes(*gauss_hermite(tensor_size(M, m, scheme)), m)
+            x, log_w = tensor_nodes(*gauss_hermite(tensor_size(M, m, scheme, count_key)), m)
         elif scheme == "cells":
             if m > 2:
-                raise ConfigError(f"algo.candidate_scheme=cells is for at most 2 actuators (this model has {m}): "
-                                  f"use random or gauss_hermite")
-            x, log_w = tensor_nodes(*noise_cells(tensor_size(M, m, scheme)), m)
+                other = "random" if scheme_key == "algo.eval_scheme" else "random or gauss_hermite"
+                raise ConfigError(f"{scheme_key}=cells is for at most 2 actuators (this model has {m}): use {other}")
+            x, log_w = tensor_nodes(*noise_cells(tensor_size(M, m, scheme, count_key)), m)
         else:
-            raise ConfigError(f"algo.candidate_scheme must be one of {', '.join(SCHEMES)}, got {scheme!r}")
+            raise ConfigError(f"{scheme_key} must be one of {', '.join(SCHEMES)}, got {scheme!r}")
         return (x * std).expand(num, M, m), log_w.expand(num, M)
+
+    def check_evaluation(self, scheme: str, candidates: int, kl_nodes: int) -> None:
+        """The final evaluation's settings (``algo.eval_*``), checked before training rather than
+        after it: cells need M = k^m and m ≤ 2; random charges the KL on k^m Gauss–Hermite nodes."""
+        if scheme == "cells":
+            self.noise_nodes("cells", candidates, 1, keys=("algo.eval_scheme", "algo.eval_candidates"))
+        elif scheme == "random":
+            self.noise_nodes("gauss_hermite", kl_nodes, 1, keys=("algo.eval_scheme", "algo.eval_kl_nodes"))
 
     def candidates(self, states: torch.Tensor, scheme: str, M: int,
                    generator: torch.Generator | None = None) -> Successors:

@@ -88,6 +88,8 @@ class CandidateActorCriticTrainer(Trainer):
         self.problem.noise_nodes(self.scheme, self.M, 1)          # validates scheme and M now
         if int(a.eval_candidates) < 2:                             # ... and the final evaluation's
             raise ConfigError(f"algo.eval_candidates must be >= 2, got {a.eval_candidates}")
+        if hasattr(self.problem, "check_evaluation"):              # (a MuJoCo model's m: not after training)
+            self.problem.check_evaluation(value(a.eval_scheme), int(a.eval_candidates), int(a.eval_kl_nodes))
         if f.first_exit and not self.problem.has_terminal:
             raise ConfigError(f"formulation=fe on problem={self.problem.name} needs a terminal set "
                               f"(problem.terminal=FILE.py:function)")
