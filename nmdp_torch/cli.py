@@ -6,6 +6,7 @@ import contextlib
 import os
 import shutil
 import sys
+import time
 
 import torch
 from hydra.core.hydra_config import HydraConfig
@@ -23,6 +24,8 @@ from .seeding import seed_everything
 #: what Hydra (and our log) put in a run folder before any work: a folder holding only these
 #: is removed when the run fails validation, so bad input leaves nothing behind
 _BOOKKEEPING = {".hydra", "train.log", "evaluate.log"}
+#: when this process started: a checkpoint older than that in the run folder is another run's
+_STARTED = time.time()
 
 
 @contextlib.contextmanager
@@ -35,7 +38,9 @@ def user_errors(run_dir: str | None = None):
         # a run that stopped after writing a checkpoint (a cost failing mid-run, a model diverging in
         # the final evaluation) keeps it: say where, on the same line
         kept = os.path.join(run_dir, "checkpoint.pt") if run_dir else None
-        kept = f" (the run's last checkpoint is kept: {kept})" if kept and os.path.isfile(kept) else ""
+        # only one this run wrote (a reused hydra.run.dir may hold an earlier run's)
+        kept = (f" (the run's last checkpoint is kept: {kept})"
+                if kept and os.path.isfile(kept) and os.path.getmtime(kept) >= _STARTED else "")
         print(f"error: {e}{kept}", file=sys.stderr)
         _remove_if_unused(run_dir)
         sys.exit(getattr(e, "exit_status", 2))

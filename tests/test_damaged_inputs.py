@@ -331,6 +331,10 @@ def test_a_run_stopped_after_a_checkpoint_says_the_checkpoint_is_kept(tmp_path):
     assert "ValueError: late failure" in line, line
     assert line.endswith(f"(the run's last checkpoint is kept: {tmp_path / 'run' / 'checkpoint.pt'})"), line
     assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["iteration"] >= 1
+    # the same folder again, failing validation: the checkpoint there is the earlier run's, not this one's
+    line = one_line(run_cli("train.py", "problem=mujoco", "problem.model=pendulum", "problem.cost=costs.py:c",
+                            "problem.sigma=-1", "hydra.run.dir=run", cwd=str(tmp_path)))
+    assert line == "error: problem.sigma=-1: must be > 0", line
 
 
 def test_a_user_function_non_finite_at_the_start_state_names_the_state():
