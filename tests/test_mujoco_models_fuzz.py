@@ -184,3 +184,15 @@ def test_final_evaluation_settings_that_cannot_run_are_refused_before_training(t
                 "algo.iterations=1", "algo.num_trajectories=2", "algo.horizon=3", "hydra.run.dir=run", cwd=str(tmp_path))
     assert r.returncode == 2 and r.stderr.strip() == line, r.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_an_lmdp_start_beyond_pi_is_wrapped_like_every_later_state(tmp_path):
+    # the start state was kept as given (3.5) while every successor is wrapped into [−π, π): a
+    # terminal predicate or q saw the same physical angle two ways
+    from nmdp_torch.problems.mujoco_lmdp import MuJoCoLMDP
+    path = tmp_path / "arm.xml"
+    path.write_text(ARM.format(option="", body="", joint="", actuators=MOTORS))
+    lmdp = MuJoCoLMDP(load_mjcf(str(path)), lambda q, v: (q ** 2).sum(-1), sigma0=0.5, init_qpos=[3.5, -7.0])
+    expect = torch.tensor([3.5 - 2 * torch.pi, -7.0 + 2 * torch.pi, 0.0, 0.0], dtype=D)
+    assert torch.allclose(lmdp.start, expect, atol=1e-15, rtol=0)
+    assert torch.allclose(lmdp.initial_states(2), expect.expand(2, 4))

@@ -108,6 +108,7 @@ class MuJoCoLMDP:
         self.start = torch.cat([self.sim.init_qpos, self.sim.init_qvel])
         # wrapped into (−π, π]: the 2π-periodic hinge angles (a limit, spring or servo is not periodic)
         self.hinge = torch.cat([self.sim.periodic, torch.zeros(self.nv, dtype=torch.bool)])
+        self.start = self.wrap(self.start)   # the start too: q and the predicates see every state wrapped
         # candidates from 1 + m MuJoCo steps per state where the step is affine in the input (MATH.md §7a)
         self.candidate_step = InputAffineStep(
             self._raw_step, self.nq, self.nv, self.m, self.dt, self.noise_std,
