@@ -196,3 +196,22 @@ def test_an_lmdp_start_beyond_pi_is_wrapped_like_every_later_state(tmp_path):
     expect = torch.tensor([3.5 - 2 * torch.pi, -7.0 + 2 * torch.pi, 0.0, 0.0], dtype=D)
     assert torch.allclose(lmdp.start, expect, atol=1e-15, rtol=0)
     assert torch.allclose(lmdp.initial_states(2), expect.expand(2, 4))
+
+
+def test_an_rk4_contact_transition_the_search_misses_is_not_called_non_invertible(tmp_path):
+    # an RK4 arm pressed into a floor: every transition is replayed exactly by its own input, yet
+    # the search finds no input for a few; the error said "the step is not invertible there"
+    from nmdp_torch.errors import SimulationError
+    floor = '<geom type="plane" size="5 5 .1" pos="0 0 .2"/></worldbody>'
+    path = tmp_path / "floor.xml"
+    path.write_text(ARM.format(option='integrator="RK4"', body="", joint="", actuators=MOTORS)
+                    .replace('contype="0" conaffinity="0"', "").replace("</worldbody>", floor))
+    p = MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=20, sigma=0.5)
+    noise = p.sample_noise(torch.Generator().manual_seed(0), 8)
+    traj = p.rollout(lambda s, t: torch.zeros(s.shape[0], 2, dtype=D), noise)
+    q1, v1 = p.step(traj.qpos[:, :-1].reshape(-1, 2), traj.qvel[:, :-1].reshape(-1, 2), traj.applied.reshape(-1, 2))
+    assert torch.equal(torch.cat([q1, v1], -1), traj.state[:, 1:].reshape(-1, 4))     # invertible at u
+    with pytest.raises(SimulationError, match=r"reproduced by no input found .*; the search missed them, or the "
+                                              r"step is not invertible .*RK4 with contacts") as e:
+        p.recover(traj)
+    assert "\n" not in str(e.value)

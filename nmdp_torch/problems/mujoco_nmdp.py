@@ -786,11 +786,16 @@ class MuJoCoNMDP:
             return u, miss
         if not (miss <= RECOVERY_TOL).all():
             bad = ~(miss <= RECOVERY_TOL)
+            # measured: transitions of an RK4 arm pressed into a floor, replayed exactly by their own
+            # input, that the search did not find (15 of 960); not a property of the step
+            why = ("the search missed them, or the step is not invertible in the input there (RK4 with contacts "
+                   "or limits jumps in the input inside a step: the Euler or implicitfast integrator avoids that)"
+                   if self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4 and has_constraints(self.model)
+                   else "the step is not invertible in the input there")
             raise SimulationError(
                 f"problem.model: the noise cannot be recovered from the states: {int(bad.sum())} of "
-                f"{miss.numel()} transitions are reproduced by no input (worst relative miss "
-                f"{float(miss[bad].nan_to_num(math.inf).max()):.2g} > {RECOVERY_TOL:g}); the step is not "
-                f"invertible in the input there")
+                f"{miss.numel()} transitions are reproduced by no input found (worst relative miss "
+                f"{float(miss[bad].nan_to_num(math.inf).max()):.2g} > {RECOVERY_TOL:g}); {why}")
         return u
 
     def _replay_refine(self, qpos: torch.Tensor, qvel: torch.Tensor, u0: torch.Tensor):
