@@ -98,9 +98,9 @@ def load_mjcf(model: str) -> mujoco.MjModel:
                         f"model: {', '.join(shipped_models())})")
     try:
         with MuJoCoWarnings() as said:   # the compiler's (a deprecated attribute): one line each, not a page
-            model = mujoco.MjModel.from_xml_path(path)
+            loaded = mujoco.MjModel.from_xml_path(path)
         said.say_new()
-        return model
+        return loaded
     except Exception as e:  # MuJoCo's parser: ValueError with a multi-line message
         # MuJoCo's parse errors say where on their second line ("XML parse error 6:" / "... Line number=3")
         lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
