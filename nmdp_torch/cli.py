@@ -6,13 +6,14 @@ import contextlib
 import os
 import shutil
 import sys
+import time
 
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from . import config, distributed
-from .checkpoint import load_checkpoint, write_json
+from .checkpoint import checkpoint_path, load_checkpoint, write_json
 from .config.validate import GROUPS, validate
 from .errors import NonFiniteError, StateMismatchError, UserError
 from .exact.evaluation import NumericalError
@@ -23,6 +24,8 @@ from .seeding import seed_everything
 #: what Hydra (and our log) put in a run folder before any work: a folder holding only these
 #: is removed when the run fails validation, so bad input leaves nothing behind
 _BOOKKEEPING = {".hydra", "train.log", "evaluate.log"}
+#: when this process started: a checkpoint older than that in the run folder is another run's
+_STARTED = time.time()
 
 
 @contextlib.contextmanager
@@ -35,7 +38,9 @@ def user_errors(run_dir: str | None = None):
         # a run that stopped after writing a checkpoint (a cost failing mid-run, a model diverging in
         # the final evaluation) keeps it: say where, on the same line
         kept = os.path.join(run_dir, "checkpoint.pt") if run_dir else None
-        kept = f" (the run's last checkpoint is kept: {kept})" if kept and os.path.isfile(kept) else ""
+        # only one this run wrote (a reused hydra.run.dir may hold an earlier run's)
+        kept = (f" (the run's last checkpoint is kept: {kept})"
+                if kept and os.path.isfile(kept) and os.path.getmtime(kept) >= _STARTED else "")
         print(f"error: {e}{kept}", file=sys.stderr)
         _remove_if_unused(run_dir)
         sys.exit(getattr(e, "exit_status", 2))
@@ -118,6 +123,12 @@ def _one_line_composition_error(e: BaseException, overrides: list[str], conf: st
             if ln and "HYDRA_FULL_ERROR" not in ln and ln not in lines and not ln.startswith("object_type="):
                 lines.append(ln)
     msg = "; ".join(lines) or type(e).__name__
+    if "override_grammar" in msg:      # Hydra's parser: name the override and how to quote it
+        bad = _unparsable(overrides)
+        if bad:
+            key, _, value = bad.partition("=")
+            msg = (f"cannot parse the override {bad!r} ({msg.split('; See ')[0]}): quote a value with special "
+                   f"characters, e.g. '{key}=\"{value}\"'")
     # a problem config's algo settings (float32 for pendulum_lmdp) belong to its own algorithm
     m = re.search(r"In 'problem/(\w+)'.*Key '(\w+)' not in '(\w+)'", msg)
     yaml = os.path.join(conf, "problem", f"{m.group(1)}.yaml") if m else ""
@@ -129,6 +140,18 @@ def _one_line_composition_error(e: BaseException, overrides: list[str], conf: st
             msg = (f"problem={m.group(1)} sets algo.{m.group(2)} for its own algorithm algo={default.group(1)}, "
                    f"which algo={chosen[-1] if chosen else '...'} does not have ({msg})")
     return msg
+
+
+def _unparsable(overrides: list[str]) -> str | None:
+    """The first override Hydra's grammar cannot parse, if one can be found."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    parser = OverridesParser.create()
+    for o in overrides:
+        try:
+            parser.parse_override(o)
+        except Exception:
+            return o
+    return None
 
 
 def resume_argv(argv: list[str]) -> list[str]:
@@ -214,8 +237,9 @@ def run_train(cfg: DictConfig) -> dict:
         # train.py put the checkpoint's overrides first (resume_argv), so cfg is the resumed run's
         overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith("resume=")]
         overrides = _absolute_user_files(cfg, overrides)
-        if cfg.resume:
-            ckpt = load_checkpoint(cfg.resume)
+        resume = checkpoint_path(cfg.resume) if cfg.resume else None      # a run folder: its checkpoint.pt
+        if resume:
+            ckpt = load_checkpoint(resume)
             _check_same_groups(cfg, OmegaConf.create(ckpt["config"]))
         _setup(cfg)
         trainer = build_trainer(cfg, run_dir)      # builds and validates the problem
@@ -234,11 +258,11 @@ def run_train(cfg: DictConfig) -> dict:
                                 f"trainer these settings build ({e.detail}); a resumed run keeps the settings its "
                                 f"state was built with (the model, the policy's size): drop the ones that "
                                 f"change it") from None
-            trainer.resumed_from = str(cfg.resume)
+            trainer.resumed_from = resume
         if distributed.is_main():
             say(f"run dir: {run_dir}")
             if ckpt is not None:
-                say(f"resumed from {cfg.resume} at iteration {trainer.iteration}")
+                say(f"resumed from {resume} at iteration {trainer.iteration}")
         metrics = trainer.fit()
         report(trainer, metrics)
         return metrics
@@ -249,7 +273,8 @@ def run_evaluate(cfg: DictConfig) -> dict:
 
     with user_errors(_run_dir()):
         validate(cfg)
-        ckpt = load_checkpoint(cfg.checkpoint)
+        path = checkpoint_path(cfg.checkpoint)      # a run folder: its checkpoint.pt
+        ckpt = load_checkpoint(path)
         train_cfg = OmegaConf.create(ckpt["config"])
         train_cfg.device = cfg.device              # evaluate.py's device, checked by the trainer
         torch.set_num_threads(max(1, int(cfg.num_threads)))
@@ -258,7 +283,7 @@ def run_evaluate(cfg: DictConfig) -> dict:
         trainer = build_trainer(train_cfg, out_dir)
         trainer.restore(ckpt)
         metrics = trainer.evaluate(cfg, out_dir)
-        metrics = {"checkpoint": os.path.abspath(cfg.checkpoint), "iteration": trainer.iteration, **metrics}
+        metrics = {"checkpoint": os.path.abspath(path), "iteration": trainer.iteration, **metrics}
         path = os.path.join(out_dir, "metrics.json")
         write_json(path, metrics)
         for k, v in metrics.items():

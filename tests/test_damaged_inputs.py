@@ -331,6 +331,10 @@ def test_a_run_stopped_after_a_checkpoint_says_the_checkpoint_is_kept(tmp_path):
     assert "ValueError: late failure" in line, line
     assert line.endswith(f"(the run's last checkpoint is kept: {tmp_path / 'run' / 'checkpoint.pt'})"), line
     assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["iteration"] >= 1
+    # the same folder again, failing validation: the checkpoint there is the earlier run's, not this one's
+    line = one_line(run_cli("train.py", "problem=mujoco", "problem.model=pendulum", "problem.cost=costs.py:c",
+                            "problem.sigma=-1", "hydra.run.dir=run", cwd=str(tmp_path)))
+    assert line == "error: problem.sigma=-1: must be > 0", line
 
 
 def test_a_user_function_non_finite_at_the_start_state_names_the_state():
@@ -338,3 +342,55 @@ def test_a_user_function_non_finite_at_the_start_state_names_the_state():
     q, v, u = (torch.zeros(2, 3, k, dtype=torch.float64) for k in (2, 2, 1))
     with pytest.raises(UserError, match=r"problem.cost returned nan at the start state at qpos=\[0.0, 0.0\]"):
         check_user_function("problem.cost", lambda q, v, u: q.sum(-1) / 0.0 * 0.0, (q, v, u))
+
+
+def test_a_resumed_run_survives_an_unreadable_tensorboard_file_in_the_old_folder(tmp_path, capsys):
+    # resume copies the old run's curve; an event file that cannot be opened (here a directory of
+    # that name) ended the resumed run in an IsADirectoryError traceback
+    from torch.utils.tensorboard import SummaryWriter
+
+    from nmdp_torch.logger import RunLogger
+    old = tmp_path / "old"
+    w = SummaryWriter(str(old / "tensorboard"))
+    for step in (1, 2, 3):
+        w.add_scalar("objective", float(step), step)
+    w.close()
+    (old / "tensorboard" / "events.out.tfevents.0.broken").mkdir()
+    log = RunLogger(str(tmp_path / "new"), start_step=2, progress=False)
+    assert log.continue_from(str(old)) == 2              # the readable file's steps 1 and 2
+    assert "events.out.tfevents.0.broken cannot be read" in capsys.readouterr().err
+
+
+def test_a_run_folder_stands_for_its_checkpoint_in_evaluate_and_resume(good_checkpoint, tmp_path):
+    # "checkpoint not found: RUN_DIR" was all a run folder got; a folder without one is one line
+    import json
+
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    run = good_checkpoint.parent
+    r = run_cli("evaluate.py", f"checkpoint={run}", "num_rollouts=20", "hydra.run.dir=ev", cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["checkpoint"] == str(good_checkpoint)
+    r = run_cli("train.py", f"resume={run}", "algo.iterations=3", "hydra.run.dir=res", cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    steps = {e.step for f in (tmp_path / "res" / "tensorboard").iterdir()
+             for e in EventFileLoader(str(f)).Load() if e.HasField("summary")}
+    assert steps == {1, 2, 3}                         # the old run's curve was found beside its checkpoint
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="empty is a folder without a checkpoint.pt: give a checkpoint file or a run"):
+        load_checkpoint(str(tmp_path / "empty"))
+
+
+@pytest.mark.parametrize("override", ["problem.model=~/robot.xml", "problem.model=a(b).xml"])
+def test_an_override_hydra_cannot_parse_is_named_with_how_to_quote_it(override, capsys):
+    # Hydra said only "LexerNoViableAltException: ..." or "mismatched input '.' expecting <EOF>"
+    import os
+
+    from nmdp_torch.cli import check_composes
+    train = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "train.py")
+    with pytest.raises(SystemExit) as e:
+        check_composes([train, "problem=mujoco", override, "problem.cost=c.py:f"], "train")
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    key, value = override.split("=")
+    assert err.startswith(f"error: cannot parse the override '{override}' (") and "\n" not in err
+    assert err.endswith(f"""quote a value with special characters, e.g. '{key}="{value}"'""")

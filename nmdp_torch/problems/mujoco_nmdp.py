@@ -32,7 +32,8 @@ The world (``problem=mujoco``, and the shipped configs ``problem=pendulum|cartpo
 
 What cannot be recovered is refused with one line (:func:`check_model`): ball and free joints
 (quaternion states), actuators with activation dynamics or plugins (a state the trajectory does
-not show), no-slip post-processing (not invertible), more actuators than degrees of freedom.
+not show), no-slip post-processing (not invertible), bodies that may fall asleep (MuJoCo's sleeping
+freezes them, a hidden state), more actuators than degrees of freedom.
 
 log Π_θ(x'|x) is written as the Gaussian log-density of the recovered ε; the Jacobian
 |∂ε/∂x'| of the change of variables depends on (x, x') only, never on θ, so it is left out
@@ -90,11 +91,16 @@ def load_mjcf(model: str) -> mujoco.MjModel:
     """An MjModel from an MJCF path or a shipped model name, or a one-line :class:`UserError`."""
     path = shipped_model_path(model) if os.sep not in model and not model.endswith(".xml") else None
     path = path or os.path.expanduser(model)
+    if os.path.isdir(path):
+        raise UserError(f"problem.model: {model!r} is a folder, not an MJCF file (give the path of its .xml)")
     if not os.path.isfile(path):
         raise UserError(f"problem.model: no MJCF file {model!r} (give a path to an .xml or a shipped "
                         f"model: {', '.join(shipped_models())})")
     try:
-        return mujoco.MjModel.from_xml_path(path)
+        with MuJoCoWarnings() as said:   # the compiler's (a deprecated attribute): one line each, not a page
+            loaded = mujoco.MjModel.from_xml_path(path)
+        said.say_new()
+        return loaded
     except Exception as e:  # MuJoCo's parser: ValueError with a multi-line message
         # MuJoCo's parse errors say where on their second line ("XML parse error 6:" / "... Line number=3")
         lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
@@ -125,9 +131,14 @@ def check_model(model: mujoco.MjModel) -> None:
                         f"cannot be recovered from the states")
     for a in range(model.nu):
         name = _name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)
-        if model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE:
+        if model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE and model.actuator_actnum[a] > 0:
             raise UserError(f"problem.model: actuator {name} has activation dynamics (a state the "
                             f"trajectory does not show): not supported")
+        delay = getattr(model, "actuator_delay", None)
+        if delay is not None and delay[a] > 0:
+            raise UserError(f"problem.model: actuator {name} delays its input by {float(delay[a]):g} s: the input that "
+                            f"moves the state is an earlier one, kept in a history buffer the trajectory does not "
+                            f"show, so the noise cannot be recovered (remove delay)")
         if model.actuator_plugin[a] >= 0:
             raise UserError(f"problem.model: actuator {name} is a plugin: not supported")
         if model.actuator_forcelimited[a]:
@@ -144,6 +155,17 @@ def check_model(model: mujoco.MjModel) -> None:
                         f"next state, so the noise cannot be recovered (remove actuatorfrclimited)")
     if model.na or model.nplugin:
         raise UserError("problem.model: activation or plugin states are not supported")
+    if model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP:
+        may_sleep = np.isin(model.tree_sleep_policy, [int(mujoco.mjtSleepPolicy.mjSLEEP_AUTO_ALLOWED),
+                                                      int(mujoco.mjtSleepPolicy.mjSLEEP_ALLOWED),
+                                                      int(mujoco.mjtSleepPolicy.mjSLEEP_INIT)])
+        if may_sleep.any():
+            tree = int(np.flatnonzero(may_sleep)[0])
+            body = _name(model, mujoco.mjtObj.mjOBJ_BODY, int(np.flatnonzero(model.body_treeid == tree)[0]))
+            raise UserError(f"problem.model: sleeping is enabled (<flag sleep=\"enable\"/>) and body {body} may "
+                            f"fall asleep: a sleeping body is frozen (its actuators and the noise do not move it) "
+                            f"and its sleep is a state the trajectory does not show, so the noise cannot be "
+                            f"recovered; remove the sleep flag")
     if model.opt.noslip_iterations > 0:
         raise UserError("problem.model: noslip_iterations > 0: the no-slip post-processing makes the step "
                         "not invertible in the input; set it to 0")
@@ -447,6 +469,10 @@ class MuJoCoNMDP:
             self._inv_model = copy.copy(model)
             self._inv_model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
         self._inv = mujoco.MjData(self._inv_model)
+        # joints with actuatorgravcomp: MuJoCo adds their gravity compensation to qfrc_actuator, so
+        # inverse dynamics sees it in the actuators' force; 1.0 on their dofs (None: no such joint)
+        act_gc = model.jnt_actgravcomp[model.dof_jntid].astype(np.float64) if model.nv else np.zeros(0)
+        self._actuator_gravcomp = act_gc if (act_gc.any() and model.ngravcomp) else None
         self.nstate = mujoco.mj_stateSize(model, _FULL)
         self._template = np.empty(self.nstate)        # the default full state (mocap poses, …)
         mujoco.mj_getState(model, mujoco.MjData(model), self._template, _FULL)
@@ -486,8 +512,9 @@ class MuJoCoNMDP:
         for w in range(model.nwrap):
             if model.wrap_type[w] == mujoco.mjtWrap.mjWRAP_JOINT:
                 coupled.add(int(model.wrap_objid[w]))
+        on_joint = (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT))  # the same for a hinge
         for a in range(model.nu):
-            if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT and (
+            if int(model.actuator_trntype[a]) in on_joint and (
                     model.actuator_biasprm[a, 1] != 0 or model.actuator_gainprm[a, 1] != 0):
                 coupled.add(int(model.actuator_trnid[a, 0]))
         mask = torch.zeros(self.nq, dtype=torch.bool)
@@ -514,13 +541,24 @@ class MuJoCoNMDP:
                             "the states (each actuator must move the joints in its own direction)")
         return torch.tensor(B, dtype=D)
 
+    def _why_no_force(self, a: int) -> str:
+        model = self.model
+        if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_ACTUATION:
+            return 'the model disables actuation: <flag actuation="disable"/>'
+        group = int(model.actuator_group[a])
+        if 0 <= group < 31 and model.opt.disableactuator & (1 << group):
+            return f"its group {group} is disabled by the option actuatorgroupdisable"
+        if model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_AFFINE and model.actuator_gainprm[a, 0] == 0:
+            return "its gain is zero at rest: gainprm[0] = 0, e.g. a damper"
+        return "zero gear or moment arm"
+
     def _rank_deficiency(self, B: np.ndarray) -> str:
         """Which actuators make B (nv, m) rank-deficient, in words."""
         name = lambda a: _name(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a)   # noqa: E731
         scale = max(float(np.abs(B).max()), 1e-300)
         for a in range(self.m):
             if np.abs(B[:, a]).max() <= 1e-12 * scale:
-                return f"actuator {name(a)} exerts no force at qpos0 (zero gear or moment arm)"
+                return f"actuator {name(a)} exerts no force at qpos0 ({self._why_no_force(a)})"
         for a in range(1, self.m):
             if np.linalg.matrix_rank(B[:, :a + 1]) <= a:
                 others = [name(b) for b in range(a)
@@ -717,13 +755,16 @@ class MuJoCoNMDP:
         acc = ((qvel[:, 1:] - qvel[:, :T]) / self.dt).reshape(-1, self.nv).numpy()
         out = np.empty((q.shape[0], self.nv))
         d, model, inverse = self._inv, self._inv_model, mujoco.mj_inverse
-        dq, dv, da, f = d.qpos, d.qvel, d.qacc, d.qfrc_inverse      # views, bound once
+        dq, dv, da, f, gc = d.qpos, d.qvel, d.qacc, d.qfrc_inverse, d.qfrc_gravcomp   # views, bound once
+        act_gc = self._actuator_gravcomp
         for i in range(q.shape[0]):
             dq[:] = q[i]
             dv[:] = v[i]
             da[:] = acc[i]
             inverse(model, d)
             out[i] = f
+            if act_gc is not None:    # gravity compensation the actuators carry is not B u
+                out[i] -= gc * act_gc
         return torch.from_numpy(out).reshape(k, T, self.nv)
 
     def recover(self, traj_or_qpos, qvel: Optional[torch.Tensor] = None, residual: bool = False):
@@ -745,11 +786,16 @@ class MuJoCoNMDP:
             return u, miss
         if not (miss <= RECOVERY_TOL).all():
             bad = ~(miss <= RECOVERY_TOL)
+            # measured: transitions of an RK4 arm pressed into a floor, replayed exactly by their own
+            # input, that the search did not find (15 of 960); not a property of the step
+            why = ("the search missed them, or the step is not invertible in the input there (RK4 with contacts "
+                   "or limits jumps in the input inside a step: the Euler or implicitfast integrator avoids that)"
+                   if self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4 and has_constraints(self.model)
+                   else "the step is not invertible in the input there")
             raise SimulationError(
                 f"problem.model: the noise cannot be recovered from the states: {int(bad.sum())} of "
-                f"{miss.numel()} transitions are reproduced by no input (worst relative miss "
-                f"{float(miss[bad].nan_to_num(math.inf).max()):.2g} > {RECOVERY_TOL:g}); the step is not "
-                f"invertible in the input there")
+                f"{miss.numel()} transitions are reproduced by no input found (worst relative miss "
+                f"{float(miss[bad].nan_to_num(math.inf).max()):.2g} > {RECOVERY_TOL:g}); {why}")
         return u
 
     def _replay_refine(self, qpos: torch.Tensor, qvel: torch.Tensor, u0: torch.Tensor):
@@ -929,10 +975,15 @@ def build_mujoco_problem(cfg) -> MuJoCoNMDP:
     terminal = None if cfg.terminal_cost is None else load_function(cfg.terminal_cost, "problem.terminal_cost")
     model = load_mjcf(str(cfg.model))
     name = os.path.splitext(os.path.basename(str(cfg.model)))[0]
+    actuator, u_max = str(value(cfg.actuator)), _opt_list(cfg.u_max)
+    # u_max: the tanh actuator's saturation; with the linear actuator the command's bound |u_c| ≤ u_max
+    # (in place of the ctrlrange), as on the pendulum (it was ignored there)
+    linear = actuator == "linear"
     return MuJoCoNMDP(model, cost, horizon=int(cfg.horizon), sigma=_opt_list(cfg.sigma),
                       terminal_cost=terminal, init_qpos=_opt_list(cfg.init_qpos),
-                      init_qvel=_opt_list(cfg.init_qvel), actuator=str(value(cfg.actuator)),
-                      u_max=_opt_list(cfg.u_max), dt=cfg.dt, nthread=int(cfg.nthread),
+                      init_qvel=_opt_list(cfg.init_qvel), actuator=actuator,
+                      u_max=None if linear else u_max, command_bound=u_max if linear else None,
+                      dt=cfg.dt, nthread=int(cfg.nthread),
                       name=str(cfg.name), model_name=name,
                       cost_name=f"{cfg.cost}|{cfg.terminal_cost}" if cfg.terminal_cost else str(cfg.cost))
 
