@@ -51,9 +51,11 @@ from .linalg import FactorizationTooLarge, SingularSystemError, SparseSystem
 
 GTH_MAX_N = 2500          # dense GTH fallback up to this many unknowns (~5 s)
 MAX_JUMPS = 1e10          # expected jumps to exit above which the sparse solve is not trusted
+GTH_PREFERRED_JUMPS = 1e6  # ... and above which GTH solves instead where the system is small enough for it
 VERIFY_TOL = 1e-10        # componentwise backward error a solve must reach
 FORWARD_TOL = 1e-8        # relative forward-error bound a value must meet, else the LU, else +inf
 WELL_CONDITIONED = 1e4    # expected jumps below which an LU answer needs no forward-error check
+DISCOUNT_LU_MAX_HORIZON = 1e6   # IHD: 1/(1 − γ) above which GTH, not the LU, solves (up to GTH_MAX_N)
 
 
 class NumericalError(RuntimeError):
@@ -292,16 +294,27 @@ class _ExitSystem:
             return
         if self.gamma < 1.0 or self.keep.size == 0:
             self._trusted = True
+            if self.gamma < 1.0 and 0 < self.keep.size <= GTH_MAX_N and 1.0 / (1.0 - self.gamma) > DISCOUNT_LU_MAX_HORIZON:
+                # the LU sees the exit rate 1 − γ only through I − γP̂'s rounded entries (eps
+                # each), which it loses to cancellation (measured: 7e-9 relative at
+                # γ = 1 − 1e-8); GTH is given the exit rates themselves
+                self._use_fallback(None)
             return
         jumps = None
         try:
             jumps = self.sparse.solve(np.ones(self.keep.size))
             self._trusted = bool(np.all(np.isfinite(jumps)) and self.sparse.backward_error <= VERIFY_TOL
-                                 and jumps.min() >= 1.0 - 1e-9 and jumps.max() <= MAX_JUMPS)
+                                 and jumps.min() >= 1.0 - 1e-9 and jumps.max() <= self._jump_limit())
         except SingularSystemError:
             self._trusted = False
         if not self._trusted:
             self._use_fallback(jumps)
+
+    def _jump_limit(self) -> float:
+        """Expected jumps to exit up to which the LU is trusted: its error grows like ε × jumps
+        (measured: 1.2e-7 relative in an average-cost v at ~1e9 jumps between returns), so where
+        GTH can take the system it does so above ``GTH_PREFERRED_JUMPS``."""
+        return GTH_PREFERRED_JUMPS if self.keep.size <= GTH_MAX_N else MAX_JUMPS
 
     def _use_fallback(self, jumps) -> None:
         """GTH when the sparse solve cannot be trusted; beyond GTH_MAX_N, +inf at the states
@@ -325,7 +338,7 @@ class _ExitSystem:
             # which saves the separate conditioning solve
             x = self._sparse_solve(rhs, transpose, x0)
             if x is not None and self.sparse.backward_error <= VERIFY_TOL and x.min() >= rhs.min() * (1 - 1e-9) \
-                    and x.max() / rhs.min() <= MAX_JUMPS:
+                    and x.max() / rhs.min() <= self._jump_limit():
                 self._trusted = True
                 return x
         self._check_conditioning()

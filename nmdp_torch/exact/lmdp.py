@@ -55,9 +55,27 @@ def gbar(formulation: Formulation | str, gamma: float | None = None) -> float:
     return Formulation.of(formulation, gamma).gbar
 
 
+LARGE_TILT = 2.0 ** 20    # |f| above which tilted_log_pi shifts f per row (ulp(2^20) ≈ 2e-10)
+
+
 def tilted_log_pi(problem: TabularProblem, f: torch.Tensor) -> torch.Tensor:
-    """log Π(x'|x) of Π ∝ P0 exp(−f(x')) on every edge (logsumexp per row)."""
-    logits = problem.log_p0 - f[problem.indices]
+    """log Π(x'|x) of Π ∝ P0 exp(−f(x')) on every edge (logsumexp per row).
+
+    f is shifted by its smallest value over each row's successors first: the logsumexp of
+    logits of size |f| is rounded to ulp(|f|), which at IHD's f ≈ c/(1 − γ) ~ 1e10 left every
+    row's probabilities summing to 1 ± 1e-6, and the evaluated value of such a policy off by
+    3e-7 relative (γ = 1 − 1e-10, below v* even). Shifted, the logits are the exactly
+    representable differences f(x') − min f and each row is normalised to rounding. Only tilts
+    beyond ``LARGE_TILT`` are shifted: below it the rounding is at most 1e-10 and the shift
+    would move every evaluation at rounding level, which a nearly trapped policy amplifies
+    (tests/test_exact_large.py "trapped" flips between two +inf-or-finite verdicts)."""
+    fj = f[problem.indices]
+    finite = fj[torch.isfinite(fj)]
+    if finite.numel() and float(finite.abs().max()) > LARGE_TILT:
+        low = torch.full((problem.n,), torch.inf, dtype=fj.dtype).scatter_reduce(0, problem.edge_row, fj, reduce="amin")
+        low = torch.where(torch.isfinite(low), low, torch.zeros_like(low))
+        fj = fj - low[problem.edge_row]
+    logits = problem.log_p0 - fj
     return logits - segment_logsumexp(logits, problem.edge_row, problem.n)[problem.edge_row]
 
 
@@ -501,13 +519,22 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         if not bool(torch.isfinite(ev.v).all()):
             raise NumericalError(f"{method}: a Newton iterate's policy never exits from "
                                  f"{int((~torch.isfinite(ev.v)).sum())} states")
+        step = float((ev.v - v).abs().max())
         v, rho = ev.v, ev.rho
         it += 1
         res = residual(v, rho)
         if res < best[0]:
             best, stalled = (res, v, rho), 0
         else:
+            if formulation.discounted and res <= best[0]:
+                best = (res, v, rho)   # policy iteration: a later iterate of equal residual is no worse
             stalled += 1
+        if formulation.discounted and step <= tol * scale:
+            # the residual's rounding floor ε·|v| hides errors up to ε·|v|/(1 − γ) (measured at
+            # γ = 1 − 1e-10: the first iterate at that floor was 3e-8 off, two steps later 3e-14);
+            # Newton's own step bounds the error of the iterate it started from
+            best = (res, v, rho)
+            break
     res, v, rho = best
     log_pi = tilted_log_pi(problem, g * v)
     if formulation.average_cost:
