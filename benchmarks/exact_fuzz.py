@@ -9,6 +9,7 @@ policies) against mpmath in jump-chain form, plus J(π) ≥ J*. Prints every dis
 writes ``benchmarks/results/<name>.json`` (docs/MATH.md §2a, what it found).
 
     python benchmarks/exact_fuzz.py --seeds 0 60 [--dps 200] [--vi-tol 1e-15]
+    python benchmarks/exact_fuzz.py --classes all [--count 6] [--seeds 7 8]   # exact_fuzz_classes.py
 """
 import argparse, json, os
 import sys, math, time, traceback
@@ -97,9 +98,36 @@ ap.add_argument("--lazy-rings", type=int, default=0, metavar="K",
                 help="instead: average cost on K lazy 60-state rings with 400-500-nat cost spikes (the "
                      "nearly splitting chains of docs/MATH.md §2a, the generator of "
                      "tests/test_exact_conditioning_edges.py), counting the verified solves")
+ap.add_argument("--classes", nargs="+", default=None, metavar="NAME",
+                help="instead: the problem classes of benchmarks/exact_fuzz_classes.py (gamma_extreme, flat_costs, "
+                     "extreme_q, tiny_p0, terminals, structure, or all), each against mpmath or a closed form, "
+                     "writing results/exact_fuzz_classes.json")
+ap.add_argument("--count", type=int, default=6, help="with --classes: draws per class (each yields 1-7 problems)")
 args = ap.parse_args()
-# the two modes write different files: a lazy-ring count must not overwrite the fuzz's disagreements
-args.name = args.name or ("exact_fuzz_lazy_rings" if args.lazy_rings else "exact_fuzz")
+# the modes write different files: a lazy-ring count must not overwrite the fuzz's disagreements
+args.name = args.name or ("exact_fuzz_lazy_rings" if args.lazy_rings else "exact_fuzz_classes" if args.classes
+                          else "exact_fuzz")
+if args.classes:
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import exact_fuzz_classes as fuzz_classes
+    names = list(fuzz_classes.CLASSES) if args.classes == ["all"] else args.classes
+    rows = []
+    for name in names:
+        def show(r):
+            evs = " ".join(f"eval{e['scale']:g}:{e['status']}" + (f"({e['error_v']:.1e})" if "error_v" in e else "")
+                           for e in r.get("evaluations", []))
+            err = f"{r['error_v']:.1e}" if "error_v" in r else r.get("error", "")[:160]
+            print(f"{r['status']:>22} {r['tag']} {r['form']}{r['gamma'] or ''} {r.get('method', '')} "
+                  f"{r.get('seconds', 0):.2f}s {err} {evs}", flush=True)
+        rows += fuzz_classes.run_class(name, args.count, args.seeds[0], dps=min(args.dps, 60), log=show)
+    bad_rows = [r for r in rows if r["status"] not in ("ok", "refused-by-validation")]
+    print(f"{len(rows)} problems, {len(bad_rows)} not ok (WRONG / EVAL-WRONG / NumericalError / no reference); "
+          f"{sum(r['status'] == 'refused-by-validation' for r in rows)} refused by validation")
+    os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
+    with open(os.path.join(os.path.dirname(__file__), "results", f"{args.name}.json"), "w") as fh:
+        json.dump({"classes": names, "count": args.count, "seed": args.seeds[0], "tolerance": fuzz_classes.TOL,
+                   "rows": rows}, fh, indent=1, default=float)
+    sys.exit(0)
 if args.lazy_rings:
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
     from test_exact_conditioning_edges import lazy_ring
