@@ -126,6 +126,15 @@ def dense(problem):
     return P
 
 
+def random_graph(n, seed, k=3):
+    """k random successors per state and a weak ring through all (irreducible)."""
+    rng = np.random.default_rng(seed)
+    P = np.zeros((n, n))
+    P[np.repeat(np.arange(n), k), rng.integers(0, n, n * k)] = rng.uniform(.01, 1, n * k)
+    P += np.roll(np.eye(n), 1, 1) * .05
+    return P / P.sum(1, keepdims=True), rng.uniform(0, 5, n)
+
+
 def ring(n, seed, stay=0.3):
     rng = np.random.default_rng(seed)
     P = np.eye(n) * stay + np.roll(np.eye(n), 1, 1) * rng.uniform(.2, 1, n)[:, None] \
@@ -147,16 +156,19 @@ def test_tilted_policy_rows_sum_to_one_under_a_huge_tilt():
     assert torch.allclose(pi, again, rtol=1e-9, atol=0)
 
 
+@pytest.mark.parametrize("graph", ["ring", "random"])
 @pytest.mark.parametrize("gap, rtol", [(1e-10, 1e-11), (1e-12, 1e-8)])
-def test_ihd_optimum_near_gamma_one_matches_mpmath(gap, rtol):
+def test_ihd_optimum_near_gamma_one_matches_mpmath(graph, gap, rtol):
     """γ = 1 − 1e-10: v* ≈ 1e10 was returned 1e-7 off (γ = 1 − 1e-12: 9e-5), its Bellman
     residual at rounding: every Newton iterate's policy summed to 1 ± 1e-6 per row, and the
-    first iterate at the residual's rounding floor was returned. Now 8e-14 and 2e-9: at
+    first iterate at the residual's rounding floor was returned (random graph, γ = 1 − 1e-12:
+    3e-7 after the rows were normalised, as Newton kept that iterate). Now ≤ 1e-13 and 2e-9: at
     γ = 1 − 1e-12 the tilt γv ≈ 2.5e12 itself is rounded to 5e-4, so the Newton iterates'
     policies jitter by that much and their values by ~1e-9 relative."""
-    P, q = ring(8, 0)
+    P, q = ring(8, 0) if graph == "ring" else random_graph(10, 7)
     gamma = 1.0 - gap
-    prob = make_problem(sp.csr_matrix(P), q, np.ones(8) / 8, np.zeros(8, bool)).validate("ihd", gamma)
+    n = len(q)
+    prob = make_problem(sp.csr_matrix(P), q, np.ones(n) / n, np.zeros(n, bool)).validate("ihd", gamma)
     sol = lmdp.solve(prob, "ihd", gamma)
     ref = mp_discounted_optimum(dense(prob), q, gamma)
     err = float(np.max(np.abs(sol.v.numpy() - ref))) / float(np.abs(ref).max())
@@ -266,8 +278,9 @@ def karp_min_mean_cycle(P, q):
 def test_nmdp_average_cost_infimum_with_costs_up_to_1e4():
     from nmdp_torch.exact import nmdp
     n = 8
+    P = np.eye(n) * .3 + np.roll(np.eye(n), 1, 1) * .4 + np.roll(np.eye(n), -1, 1) * .3
     rng = np.random.default_rng(0)
-    P, _ = ring(n, 0)
+    rng.uniform(0, 1, n)
     q = rng.uniform(0, 1e4, n)
     prob = make_problem(sp.csr_matrix(P), q, np.ones(n) / n, np.zeros(n, bool), cost_type="nmdp").validate("ih")
     out = nmdp.solve(prob, "ih")

@@ -503,7 +503,7 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
     if formulation.average_cost:
         rho = evaluate_policy(problem, tilted_log_pi(problem, g * v), "ih").rho
     res = residual(v, rho)
-    best = (res, v, rho)
+    best, best_step = (res, v, rho), math.inf
     it = stalled = 0
     # IHD's Bellman map contracts by γ, so a residual r leaves an error up to r/(1 − γ) in v
     # (measured: residual 5e-11 at γ = 0.999 was 5e-8 off): aim at tol·(1 − γ) so that the
@@ -523,18 +523,22 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         v, rho = ev.v, ev.rho
         it += 1
         res = residual(v, rho)
-        if res < best[0]:
+        if formulation.discounted:
+            # the residual's rounding floor ε·|v| hides errors up to ε·|v|/(1 − γ) (measured at
+            # γ = 1 − 1e-12: the first iterate at that floor was 2e-5 off, later ones 1e-9):
+            # Newton's own step bounds the error of the iterate it started from, so progress is
+            # the step, and the iterate after the smallest step is kept
+            if step <= tol * scale:
+                best = (res, v, rho)
+                break
+            if step < best_step:
+                best, best_step, stalled = (res, v, rho), step, 0
+            else:
+                stalled += 1
+        elif res < best[0]:
             best, stalled = (res, v, rho), 0
         else:
-            if formulation.discounted and res <= best[0]:
-                best = (res, v, rho)   # policy iteration: a later iterate of equal residual is no worse
             stalled += 1
-        if formulation.discounted and step <= tol * scale:
-            # the residual's rounding floor ε·|v| hides errors up to ε·|v|/(1 − γ) (measured at
-            # γ = 1 − 1e-10: the first iterate at that floor was 3e-8 off, two steps later 3e-14);
-            # Newton's own step bounds the error of the iterate it started from
-            best = (res, v, rho)
-            break
     res, v, rho = best
     log_pi = tilted_log_pi(problem, g * v)
     if formulation.average_cost:
