@@ -215,6 +215,26 @@ def test_fe_evaluation_with_long_exit_times_matches_mpmath():
     assert float(np.max(np.abs(ev.v.numpy() - ref) / np.maximum(ref, 1))) < 1e-11
 
 
+@pytest.mark.parametrize("n, seed", [(200, 2), (800, 0)])
+def test_fe_zero_costs_on_a_ring_of_random_rates_is_zero(n, seed):
+    """Zero costs everywhere (terminal included): v* = 0 exactly (the passive policy is
+    optimal, its KL 0). Rates uniform in (0.05, 1) make the ring a random-potential landscape
+    whose exit times are beyond 1e10 steps: the z solve's smooth error (v = 4e-5 at n = 800,
+    1e-8 at n = 200) was accepted on its Bellman residual (5e-16)."""
+    rng = np.random.default_rng(seed)
+    P = np.eye(n) * .2 + np.roll(np.eye(n), 1, 1) * rng.uniform(.05, 1, n)[:, None] \
+        + np.roll(np.eye(n), -1, 1) * rng.uniform(.05, 1, n)[:, None]
+    P /= P.sum(1, keepdims=True)
+    T = np.zeros(n, bool)
+    T[0] = True
+    P[0] = 0
+    P[0, 0] = 1
+    prob = make_problem(sp.csr_matrix(P), np.zeros(n), np.ones(n) / n, T).validate("fe")
+    sol = lmdp.solve(prob, "fe")
+    assert float(sol.v.abs().max()) < 1e-12, sol.method
+    assert abs(sol.objective) < 1e-12
+
+
 def test_ih_evaluation_of_a_nearly_split_policy_matches_mpmath():
     """A random tilt (scale 30) of a ring whose rows span 1e-283 … 1: its stationary
     distribution spans 1e-43 … 0.75; the pinned LU's ρ was 5.6e-9 off and v 1.2e-7 (of its
@@ -300,3 +320,19 @@ def test_nmdp_discounted_infimum_near_gamma_one():
         .validate("ihd", gamma)
     out = nmdp.solve(prob, "ihd", gamma)
     assert float(np.max(np.abs(out.v.numpy() * (1 - gamma) - 1))) < 1e-9
+
+
+@pytest.mark.xfail(strict=True, reason="average cost: the z-space eigenvector's smooth error (spread 1.6e-8 where "
+                                       "v* = 0; 2.7e-6 at 2500 states) is accepted on its Bellman residual (4e-16)")
+def test_ih_equal_costs_on_a_ring_of_random_rates_has_zero_differential_value():
+    """All costs 2.5: c* = 2.5 and v* = 0 exactly (the passive policy is optimal, its KL 0);
+    the ring's random rates make its mixing time beyond 1e10 steps (as in the FE test above)."""
+    n = 800
+    rng = np.random.default_rng(0)
+    P = np.eye(n) * .2 + np.roll(np.eye(n), 1, 1) * rng.uniform(.05, 1, n)[:, None] \
+        + np.roll(np.eye(n), -1, 1) * rng.uniform(.05, 1, n)[:, None]
+    P /= P.sum(1, keepdims=True)
+    prob = make_problem(sp.csr_matrix(P), np.full(n, 2.5), np.ones(n) / n, np.zeros(n, bool)).validate("ih")
+    sol = lmdp.solve(prob, "ih")
+    assert abs(sol.rho - 2.5) < 1e-14
+    assert float(sol.v.max() - sol.v.min()) < 1e-10, sol.method

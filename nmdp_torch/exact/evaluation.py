@@ -51,7 +51,9 @@ from .linalg import FactorizationTooLarge, SingularSystemError, SparseSystem
 
 GTH_MAX_N = 2500          # dense GTH fallback up to this many unknowns (~5 s)
 MAX_JUMPS = 1e10          # expected jumps to exit above which the sparse solve is not trusted
-GTH_PREFERRED_JUMPS = 1e6  # ... and above which GTH solves instead where the system is small enough for it
+GTH_PREFERRED_JUMPS = 1e6  # ... and above which GTH solves instead, up to GTH_ACCURATE_MAX_N unknowns
+GTH_ACCURATE_MAX_N = 500   # GTH for accuracy alone (not trust) only this small: 0.3 s, where 2500 took 90-125 s per
+                           # evaluation at load 4 (an IHD solve at γ = 1 − 1e-8 on 2500 states: 125 s)
 VERIFY_TOL = 1e-10        # componentwise backward error a solve must reach
 FORWARD_TOL = 1e-8        # relative forward-error bound a value must meet, else the LU, else +inf
 WELL_CONDITIONED = 1e4    # expected jumps below which an LU answer needs no forward-error check
@@ -294,7 +296,8 @@ class _ExitSystem:
             return
         if self.gamma < 1.0 or self.keep.size == 0:
             self._trusted = True
-            if self.gamma < 1.0 and 0 < self.keep.size <= GTH_MAX_N and 1.0 / (1.0 - self.gamma) > DISCOUNT_LU_MAX_HORIZON:
+            if self.gamma < 1.0 and 0 < self.keep.size <= GTH_ACCURATE_MAX_N and \
+                    1.0 / (1.0 - self.gamma) > DISCOUNT_LU_MAX_HORIZON:
                 # the LU sees the exit rate 1 − γ only through I − γP̂'s rounded entries (eps
                 # each), which it loses to cancellation (measured: 7e-9 relative at
                 # γ = 1 − 1e-8); GTH is given the exit rates themselves
@@ -314,7 +317,7 @@ class _ExitSystem:
         """Expected jumps to exit up to which the LU is trusted: its error grows like ε × jumps
         (measured: 1.2e-7 relative in an average-cost v at ~1e9 jumps between returns), so where
         GTH can take the system it does so above ``GTH_PREFERRED_JUMPS``."""
-        return GTH_PREFERRED_JUMPS if self.keep.size <= GTH_MAX_N else MAX_JUMPS
+        return GTH_PREFERRED_JUMPS if self.keep.size <= GTH_ACCURATE_MAX_N else MAX_JUMPS
 
     def _use_fallback(self, jumps) -> None:
         """GTH when the sparse solve cannot be trusted; beyond GTH_MAX_N, +inf at the states

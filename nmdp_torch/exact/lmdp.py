@@ -36,6 +36,7 @@ from .evaluation import NumericalError, evaluate_policy
 from .linalg import DIRECT_MAX_N, SingularSystemError, SparseSystem
 
 Z_MIN = 1e-250  # below this z-space solutions lose their digits to underflow
+Z_TRUSTED_STEPS = 1e6   # a z solve whose ‖A⁻¹‖∞ exceeds this gets at least one Newton step (exact evaluation)
 
 
 @dataclass
@@ -209,6 +210,9 @@ def _verified(sol: "Solution") -> bool:
     return math.isfinite(sol.objective) and sol.residual <= ACCEPT * scale
 
 
+_ILL = " (ill-conditioned)"   # a start label's suffix: _newton takes at least one step from it
+
+
 def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     """First exit in z space: one sparse linear solve, kept representable by scaling.
 
@@ -224,7 +228,7 @@ def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     zero = torch.zeros_like(problem.q)
     v, partial = _fe_scaled_solve(problem, zero)
     if v is not None:
-        return v, "z-linear-solve"
+        return v, "z-linear-solve" + _ILL * problem.extras.pop("_fe_z_ill_conditioned", False)
     # Where z was representable (near the exits) v is exact; fit the path costs to it there,
     # v ≈ α · path, and use α · path as the guess everywhere.
     path = _path_value(problem, problem.terminal.numpy())
@@ -234,7 +238,8 @@ def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     for newton_steps in range(8):
         v, _ = _fe_scaled_solve(problem, guess)
         if v is not None:
-            return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "")
+            return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "") \
+                + _ILL * problem.extras.pop("_fe_z_ill_conditioned", False)
         guess = evaluate_policy(problem, tilted_log_pi(problem, guess), "fe", visitation=False).v
     return guess, "newton"
 
@@ -262,11 +267,19 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
     diag = _loop_diagonal(_mass_away(P)[N], PNN.row[loops], -qN)
     scaled = np.where(loops, 0.0, scaled)
     A = sp.diags(diag, format="csr") - sp.csr_matrix((scaled, (PNN.row, PNN.col)), shape=(N.size, N.size))
-    y = SparseSystem(A).solve(b)
+    system = SparseSystem(A)
+    y = system.solve(b)
     good = np.isfinite(y) & (y > Z_MIN) & (y < 1.0 / Z_MIN)
     with np.errstate(divide="ignore", invalid="ignore"):
         vN = np.where(good, sN - np.log(np.where(good, y, 1.0)), np.nan)
     v[torch.from_numpy(N)] = torch.from_numpy(vN)
+    if good.all():
+        # ‖A⁻¹‖∞ (A an M-matrix: A⁻¹1 ≥ 0, one more solve with the same factors) bounds how far
+        # rounding carries y: a smooth error of ε‖A⁻¹‖ leaves no trace in the Bellman residual
+        # (zero costs on an 800-state ring of random rates: v = 4e-5 where v* = 0, residual 5e-16)
+        with np.errstate(all="ignore"):
+            steps = system.solve(np.ones(N.size))
+        problem.extras["_fe_z_ill_conditioned"] = not float(np.max(steps, initial=0.0)) <= Z_TRUSTED_STEPS
     return (v if good.all() else None), v
 
 
@@ -500,10 +513,12 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         return bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
 
     rho = None
+    min_steps = 1 if method.endswith(_ILL) else 0
     if formulation.average_cost:
         rho = evaluate_policy(problem, tilted_log_pi(problem, g * v), "ih").rho
     res = residual(v, rho)
-    best, best_step = (res, v, rho), math.inf
+    # an ill-conditioned start's small residual says nothing: the first evaluated iterate replaces it
+    best, best_step = (math.inf if min_steps else res, v, rho), math.inf
     it = stalled = 0
     # IHD's Bellman map contracts by γ, so a residual r leaves an error up to r/(1 − γ) in v
     # (measured: residual 5e-11 at γ = 0.999 was 5e-8 off): aim at tol·(1 − γ) so that the
@@ -513,7 +528,7 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         scale = max(1.0, float(v.abs().max()))
         # near rounding the residual jitters instead of shrinking: stop once it has not
         # improved for 3 steps (far from it, Newton may well raise the residual for a while)
-        if res <= target * scale or (stalled >= 3 and best[0] <= 1e-6 * scale):
+        if it >= min_steps and (res <= target * scale or (stalled >= 3 and best[0] <= 1e-6 * scale)):
             break
         ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma, visitation=False, v0=v)
         if not bool(torch.isfinite(ev.v).all()):
