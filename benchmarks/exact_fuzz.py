@@ -100,7 +100,7 @@ ap.add_argument("--lazy-rings", type=int, default=0, metavar="K",
                      "tests/test_exact_conditioning_edges.py), counting the verified solves")
 ap.add_argument("--classes", nargs="+", default=None, metavar="NAME",
                 help="instead: the problem classes of benchmarks/exact_fuzz_classes.py (gamma_extreme, flat_costs, "
-                     "extreme_q, tiny_p0, terminals, structure, or all), each against mpmath or a closed form, "
+                     "extreme_q, tiny_p0, terminals, structure, valleys, or all), each against mpmath or a closed form, "
                      "writing results/exact_fuzz_classes.json")
 ap.add_argument("--count", type=int, default=6, help="with --classes: draws per class (each yields 1-7 problems)")
 args = ap.parse_args()

@@ -317,8 +317,24 @@ def gen_structure(rng, count):
         yield f"star-exit-hub n={n} s{s}", Sf, q, T, "fe", None
 
 
+def gen_valleys(rng, count):
+    """Rings of random rates (0.05 … 1 each way): a random potential whose exit and mixing
+    times pass 1e10 steps by a few hundred states; equal costs (closed forms) in every
+    formulation, FE with the exit at one state and zero costs (v* = 0)."""
+    for s in range(count):
+        n = [200, 800, 2500][s % 3]
+        P = np.eye(n) * .2 + np.roll(np.eye(n), 1, 1) * rng.uniform(.05, 1, n)[:, None] \
+            + np.roll(np.eye(n), -1, 1) * rng.uniform(.05, 1, n)[:, None]
+        P /= P.sum(1, keepdims=True)
+        Pf, T = _fe_version(P, rng, 1)
+        yield f"valley-zero-fe n={n} s{s}", Pf, np.zeros(n), T, "fe", None
+        yield f"valley-equal n={n} s{s}", P, np.full(n, 2.5), None, "ih", None
+        yield f"valley-equal n={n} s{s}", P, np.full(n, 2.5), None, "ihd", 0.999
+
+
 CLASSES = {"gamma_extreme": gen_gamma_extreme, "flat_costs": gen_flat_costs, "extreme_q": gen_extreme_q,
-           "tiny_p0": gen_tiny_p0, "terminals": gen_terminals, "structure": gen_structure}
+           "tiny_p0": gen_tiny_p0, "terminals": gen_terminals, "structure": gen_structure,
+           "valleys": gen_valleys}
 
 
 def closed_form(tag, P, q, T, form, g):
