@@ -336,3 +336,22 @@ def test_ih_equal_costs_on_a_ring_of_random_rates_has_zero_differential_value():
     sol = lmdp.solve(prob, "ih")
     assert abs(sol.rho - 2.5) < 1e-14
     assert float(sol.v.max() - sol.v.min()) < 1e-10, sol.method
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="FE z solve above Z_CHECK_MAX_N (1000) unknowns is not checked for its "
+                                       "conditioning: v = 0.19 where v* = 0, accepted on a 4e-16 residual")
+def test_fe_zero_costs_on_a_2500_state_ring_of_random_rates_is_zero():
+    """As the 800-state case above, at 2500 states (rates uniform in (0.2, 1) each way)."""
+    n = 2500
+    rng = np.random.default_rng(0)
+    P = np.eye(n) * .2 + np.roll(np.eye(n), 1, 1) * rng.uniform(.2, 1, n)[:, None] \
+        + np.roll(np.eye(n), -1, 1) * rng.uniform(.2, 1, n)[:, None]
+    P /= P.sum(1, keepdims=True)
+    T = np.zeros(n, bool)
+    T[0] = True
+    P[0] = 0
+    P[0, 0] = 1
+    prob = make_problem(sp.csr_matrix(P), np.zeros(n), np.ones(n) / n, T).validate("fe")
+    sol = lmdp.solve(prob, "fe")
+    assert float(sol.v.abs().max()) < 1e-12, sol.method

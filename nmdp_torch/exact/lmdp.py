@@ -32,11 +32,12 @@ from scipy.sparse import csgraph
 from ..formulation import Formulation
 from ..problems.successors import segment_logsumexp
 from ..problems.tabular import TabularProblem
-from .evaluation import GTH_MAX_N, NumericalError, evaluate_policy
+from .evaluation import NumericalError, evaluate_policy
 from .linalg import DIRECT_MAX_N, SingularSystemError, SparseSystem
 
 Z_MIN = 1e-250  # below this z-space solutions lose their digits to underflow
 Z_TRUSTED_STEPS = 1e6   # a z solve whose ‖A⁻¹‖∞ exceeds this gets at least one Newton step (exact evaluation)
+Z_CHECK_MAX_N = 1000     # ... checked up to this many unknowns
 
 
 @dataclass
@@ -273,12 +274,13 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
     with np.errstate(divide="ignore", invalid="ignore"):
         vN = np.where(good, sN - np.log(np.where(good, y, 1.0)), np.nan)
     v[torch.from_numpy(N)] = torch.from_numpy(vN)
-    if good.all() and N.size <= GTH_MAX_N:
+    if good.all() and N.size <= Z_CHECK_MAX_N:
         # ‖A⁻¹‖∞ (A an M-matrix: A⁻¹1 ≥ 0, one more solve with the same factors) bounds how far
         # rounding carries y: a smooth error of ε‖A⁻¹‖ leaves no trace in the Bellman residual
         # (zero costs on an 800-state ring of random rates: v = 4e-5 where v* = 0, residual 5e-16).
-        # Only up to GTH's size: above it the Newton step's evaluation cannot do better (its
-        # untrusted states become +inf) and costs minutes (a 10⁵-state line ran > 30 min)
+        # Only up to Z_CHECK_MAX_N: the Newton step's evaluation of such a chain needs GTH
+        # (dense, m³: 2500 unknowns took 20+ min of steps at load 8), and above GTH's size it
+        # cannot do better at all (its untrusted states become +inf; a 10⁵-state line ran > 30 min)
         with np.errstate(all="ignore"):
             steps = system.solve(np.ones(N.size))
         problem.extras["_fe_z_ill_conditioned"] = not float(np.max(steps, initial=0.0)) <= Z_TRUSTED_STEPS
