@@ -36,6 +36,8 @@ from .evaluation import NumericalError, evaluate_policy
 from .linalg import DIRECT_MAX_N, SingularSystemError, SparseSystem
 
 Z_MIN = 1e-250  # below this z-space solutions lose their digits to underflow
+Z_TRUSTED_STEPS = 1e6   # a z solve whose ‖A⁻¹‖∞ exceeds this gets at least one Newton step (exact evaluation)
+Z_CHECK_MAX_N = 1000     # ... checked up to this many unknowns
 
 
 @dataclass
@@ -55,9 +57,27 @@ def gbar(formulation: Formulation | str, gamma: float | None = None) -> float:
     return Formulation.of(formulation, gamma).gbar
 
 
+LARGE_TILT = 2.0 ** 20    # |f| above which tilted_log_pi shifts f per row (ulp(2^20) ≈ 2e-10)
+
+
 def tilted_log_pi(problem: TabularProblem, f: torch.Tensor) -> torch.Tensor:
-    """log Π(x'|x) of Π ∝ P0 exp(−f(x')) on every edge (logsumexp per row)."""
-    logits = problem.log_p0 - f[problem.indices]
+    """log Π(x'|x) of Π ∝ P0 exp(−f(x')) on every edge (logsumexp per row).
+
+    f is shifted by its smallest value over each row's successors first: the logsumexp of
+    logits of size |f| is rounded to ulp(|f|), which at IHD's f ≈ c/(1 − γ) ~ 1e10 left every
+    row's probabilities summing to 1 ± 1e-6, and the evaluated value of such a policy off by
+    3e-7 relative (γ = 1 − 1e-10, below v* even). Shifted, the logits are the exactly
+    representable differences f(x') − min f and each row is normalised to rounding. Only tilts
+    beyond ``LARGE_TILT`` are shifted: below it the rounding is at most 1e-10 and the shift
+    would move every evaluation at rounding level, which a nearly trapped policy amplifies
+    (tests/test_exact_large.py "trapped" flips between two +inf-or-finite verdicts)."""
+    fj = f[problem.indices]
+    finite = fj[torch.isfinite(fj)]
+    if finite.numel() and float(finite.abs().max()) > LARGE_TILT:
+        low = torch.full((problem.n,), torch.inf, dtype=fj.dtype).scatter_reduce(0, problem.edge_row, fj, reduce="amin")
+        low = torch.where(torch.isfinite(low), low, torch.zeros_like(low))
+        fj = fj - low[problem.edge_row]
+    logits = problem.log_p0 - fj
     return logits - segment_logsumexp(logits, problem.edge_row, problem.n)[problem.edge_row]
 
 
@@ -254,6 +274,9 @@ def _rejection(problem: TabularProblem, formulation: Formulation, sol: "Solution
     return None
 
 
+_ILL = " (ill-conditioned)"   # a start label's suffix: _newton takes at least one step from it
+
+
 def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     """First exit in z space: one sparse linear solve, kept representable by scaling.
 
@@ -269,7 +292,7 @@ def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     zero = torch.zeros_like(problem.q)
     v, partial = _fe_scaled_solve(problem, zero)
     if v is not None:
-        return v, "z-linear-solve"
+        return v, "z-linear-solve" + _ILL * problem.extras.pop("_fe_z_ill_conditioned", False)
     # Where z was representable (near the exits) v is exact; fit the path costs to it there,
     # v ≈ α · path, and use α · path as the guess everywhere.
     path = _path_value(problem, problem.terminal.numpy())
@@ -279,7 +302,8 @@ def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     for newton_steps in range(8):
         v, _ = _fe_scaled_solve(problem, guess)
         if v is not None:
-            return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "")
+            return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "") \
+                + _ILL * problem.extras.pop("_fe_z_ill_conditioned", False)
         guess = evaluate_policy(problem, tilted_log_pi(problem, guess), "fe", visitation=False).v
     return guess, "newton"
 
@@ -307,11 +331,22 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
     diag = _loop_diagonal(_mass_away(P)[N], PNN.row[loops], -qN)
     scaled = np.where(loops, 0.0, scaled)
     A = sp.diags(diag, format="csr") - sp.csr_matrix((scaled, (PNN.row, PNN.col)), shape=(N.size, N.size))
-    y = SparseSystem(A).solve(b)
+    system = SparseSystem(A)
+    y = system.solve(b)
     good = np.isfinite(y) & (y > Z_MIN) & (y < 1.0 / Z_MIN)
     with np.errstate(divide="ignore", invalid="ignore"):
         vN = np.where(good, sN - np.log(np.where(good, y, 1.0)), np.nan)
     v[torch.from_numpy(N)] = torch.from_numpy(vN)
+    if good.all() and N.size <= Z_CHECK_MAX_N:
+        # ‖A⁻¹‖∞ (A an M-matrix: A⁻¹1 ≥ 0, one more solve with the same factors) bounds how far
+        # rounding carries y: a smooth error of ε‖A⁻¹‖ leaves no trace in the Bellman residual
+        # (zero costs on an 800-state ring of random rates: v = 4e-5 where v* = 0, residual 5e-16).
+        # Only up to Z_CHECK_MAX_N: the Newton step's evaluation of such a chain needs GTH
+        # (dense, m³: 2500 unknowns took 20+ min of steps at load 8), and above GTH's size it
+        # cannot do better at all (its untrusted states become +inf; a 10⁵-state line ran > 30 min)
+        with np.errstate(all="ignore"):
+            steps = system.solve(np.ones(N.size))
+        problem.extras["_fe_z_ill_conditioned"] = not float(np.max(steps, initial=0.0)) <= Z_TRUSTED_STEPS
     return (v if good.all() else None), v
 
 
@@ -616,10 +651,12 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         return bellman_residual(problem, v, formulation, gamma, rho).abs().max().item()
 
     rho = None
+    min_steps = 1 if method.endswith(_ILL) else 0
     if formulation.average_cost:
         rho = evaluate_policy(problem, tilted_log_pi(problem, g * v), "ih").rho
     res = residual(v, rho)
-    best = (res, v, rho)
+    # an ill-conditioned start's small residual says nothing: the first evaluated iterate replaces it
+    best, best_step = (math.inf if min_steps else res, v, rho), math.inf
     it = stalled = 0
     # IHD's Bellman map contracts by γ, so a residual r leaves an error up to r/(1 − γ) in v
     # (measured: residual 5e-11 at γ = 0.999 was 5e-8 off): aim at tol·(1 − γ) so that the
@@ -629,16 +666,29 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         scale = max(1.0, float(v.abs().max()))
         # near rounding the residual jitters instead of shrinking: stop once it has not
         # improved for 3 steps (far from it, Newton may well raise the residual for a while)
-        if res <= target * scale or (stalled >= 3 and best[0] <= 1e-6 * scale):
+        if it >= min_steps and (res <= target * scale or (stalled >= 3 and best[0] <= 1e-6 * scale)):
             break
         ev = evaluate_policy(problem, tilted_log_pi(problem, g * v), formulation, gamma, visitation=False, v0=v)
         if not bool(torch.isfinite(ev.v).all()):
             raise NumericalError(f"{method}: a Newton iterate's policy never exits from "
                                  f"{int((~torch.isfinite(ev.v)).sum())} states")
+        step = float((ev.v - v).abs().max())
         v, rho = ev.v, ev.rho
         it += 1
         res = residual(v, rho)
-        if res < best[0]:
+        if formulation.discounted:
+            # the residual's rounding floor ε·|v| hides errors up to ε·|v|/(1 − γ) (measured at
+            # γ = 1 − 1e-12: the first iterate at that floor was 2e-5 off, later ones 1e-9):
+            # Newton's own step bounds the error of the iterate it started from, so progress is
+            # the step, and the iterate after the smallest step is kept
+            if step <= tol * scale:
+                best = (res, v, rho)
+                break
+            if step < best_step:
+                best, best_step, stalled = (res, v, rho), step, 0
+            else:
+                stalled += 1
+        elif res < best[0]:
             best, stalled = (res, v, rho), 0
         else:
             stalled += 1
