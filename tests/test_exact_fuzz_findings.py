@@ -250,17 +250,19 @@ def test_ih_evaluation_of_a_nearly_split_policy_matches_mpmath():
     assert float(np.max(np.abs(w - v))) < 1e-10 * max(1.0, float(np.ptp(v)))
 
 
-@pytest.mark.xfail(strict=True, raises=NumericalError,
-                   reason="average cost with costs ~0 and 2.7e3-9.8e3 on a 14-state random graph: the optimal "
-                          "policy's crossing probabilities (e^-6000) underflow, every route refuses")
 def test_ih_optimum_with_costs_0_and_1e4_side_by_side():
     """Valid (validated, unichain), and c* = 0.2198049391521908 with v* spanning 2.4e4 nats is
     representable; the reference is mpmath soft policy iteration at 6000 digits
     (benchmarks/exact_fuzz_classes.py ``mp_optimum``, class extreme_q, seed 7, 75 s), stored
-    here because 60 digits cannot resolve e^-6000; its own Bellman residual there was 0."""
+    here because 60 digits cannot resolve e^-6000; its own Bellman residual there was 0.
+    The optimal policy's crossing probabilities (e^-6000) underflow, so every route that
+    evaluates a policy refuses; the renewal, which evaluates none, ended at a trial rate whose
+    first-exit system was exactly singular (SingularSystemError) until such a rate counted as
+    one past c_N; it now verifies by renewal, c* to rounding."""
     prob = load_lmdp_file(os.path.join(DATA, "ih_costs_0_and_1e4.npz")).validate("ih")
     sol = lmdp.solve(prob, "ih")
-    assert abs(sol.rho - 0.2198049391521908) < 1e-9
+    assert abs(sol.rho - 0.2198049391521908) < 1e-13
+    assert sol.residual <= 1e-12 * max(1.0, float(sol.v.abs().max()))
 
 
 @pytest.mark.slow
