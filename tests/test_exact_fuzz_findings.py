@@ -215,22 +215,27 @@ def test_fe_evaluation_with_long_exit_times_matches_mpmath():
     assert float(np.max(np.abs(ev.v.numpy() - ref) / np.maximum(ref, 1))) < 1e-11
 
 
+def zero_cost_exit_ring(n: int, seed: int, low: float):
+    """A ring with self-loops 0.2 and rates uniform in (low, 1) each way (a random potential),
+    zero costs, state 0 the absorbing exit: v* = 0 exactly."""
+    rng = np.random.default_rng(seed)
+    P = np.eye(n) * .2 + np.roll(np.eye(n), 1, 1) * rng.uniform(low, 1, n)[:, None] \
+        + np.roll(np.eye(n), -1, 1) * rng.uniform(low, 1, n)[:, None]
+    P /= P.sum(1, keepdims=True)
+    T = np.zeros(n, bool)
+    T[0] = True
+    P[0] = 0
+    P[0, 0] = 1
+    return make_problem(sp.csr_matrix(P), np.zeros(n), np.ones(n) / n, T).validate("fe")
+
+
 @pytest.mark.parametrize("n, seed", [(200, 2), (800, 0)])
 def test_fe_zero_costs_on_a_ring_of_random_rates_is_zero(n, seed):
     """Zero costs everywhere (terminal included): v* = 0 exactly (the passive policy is
     optimal, its KL 0). Rates uniform in (0.05, 1) make the ring a random-potential landscape
     whose exit times are beyond 1e10 steps: the z solve's smooth error (v = 4e-5 at n = 800,
     1e-8 at n = 200) was accepted on its Bellman residual (5e-16)."""
-    rng = np.random.default_rng(seed)
-    P = np.eye(n) * .2 + np.roll(np.eye(n), 1, 1) * rng.uniform(.05, 1, n)[:, None] \
-        + np.roll(np.eye(n), -1, 1) * rng.uniform(.05, 1, n)[:, None]
-    P /= P.sum(1, keepdims=True)
-    T = np.zeros(n, bool)
-    T[0] = True
-    P[0] = 0
-    P[0, 0] = 1
-    prob = make_problem(sp.csr_matrix(P), np.zeros(n), np.ones(n) / n, T).validate("fe")
-    sol = lmdp.solve(prob, "fe")
+    sol = lmdp.solve(zero_cost_exit_ring(n, seed, low=.05), "fe")
     assert float(sol.v.abs().max()) < 1e-12, sol.method
     assert abs(sol.objective) < 1e-12
 
@@ -345,15 +350,5 @@ def test_ih_equal_costs_on_a_ring_of_random_rates_has_zero_differential_value():
                                        "conditioning: v = 0.19 where v* = 0, accepted on a 4e-16 residual")
 def test_fe_zero_costs_on_a_2500_state_ring_of_random_rates_is_zero():
     """As the 800-state case above, at 2500 states (rates uniform in (0.2, 1) each way)."""
-    n = 2500
-    rng = np.random.default_rng(0)
-    P = np.eye(n) * .2 + np.roll(np.eye(n), 1, 1) * rng.uniform(.2, 1, n)[:, None] \
-        + np.roll(np.eye(n), -1, 1) * rng.uniform(.2, 1, n)[:, None]
-    P /= P.sum(1, keepdims=True)
-    T = np.zeros(n, bool)
-    T[0] = True
-    P[0] = 0
-    P[0, 0] = 1
-    prob = make_problem(sp.csr_matrix(P), np.zeros(n), np.ones(n) / n, T).validate("fe")
-    sol = lmdp.solve(prob, "fe")
+    sol = lmdp.solve(zero_cost_exit_ring(2500, 0, low=.2), "fe")
     assert float(sol.v.abs().max()) < 1e-12, sol.method
