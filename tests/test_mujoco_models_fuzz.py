@@ -215,3 +215,18 @@ def test_an_rk4_contact_transition_the_search_misses_is_not_called_non_invertibl
                                               r"step is not invertible .*RK4 with contacts") as e:
         p.recover(traj)
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("flag", ["", '<flag autoreset="disable"/>'])
+def test_a_diverging_step_says_what_mujoco_did_with_autoreset_on_or_off(tmp_path, flag):
+    # with autoreset disabled MuJoCo resets nothing: the message said "it reset a state to qpos0"
+    from nmdp_torch.problems.mujoco_nmdp import SimulationError
+    path = tmp_path / "fast.xml"
+    path.write_text(ARM.format(option="", body="", joint="", actuators=MOTORS)
+                    .replace('<option timestep="0.01" />', f'<option timestep="0.5">{flag}</option>'))
+    p = MuJoCoNMDP(load_mjcf(str(path)), lambda q, v, u: (q ** 2).sum(-1), horizon=5)
+    with pytest.raises(SimulationError) as e:
+        p.step(torch.zeros(4, 2, dtype=D), torch.full((4, 2), 1e11, dtype=D), torch.zeros(4, 2, dtype=D))
+    text = str(e.value)
+    assert "\n" not in text and "diverged" in text
+    assert ("reset a state to qpos0" in text) == (flag == "")

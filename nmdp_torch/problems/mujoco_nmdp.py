@@ -667,8 +667,10 @@ class MuJoCoNMDP:
         if unstable or any(d.warning[bad].number for d in self._data) or self._was_reset(state, ctrl, out):
             # MuJoCo resets a diverged state to qpos0 (or zeroes a huge input) and only warns: a
             # wrong transition, never silent
+            autoreset = not self.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_AUTORESET
             what = ("it zeroed an input beyond 1e10 or not finite" if unstable and " CTRL " in unstable[0]
-                    else "it reset a state to qpos0")
+                    else "it reset a state to qpos0" if autoreset
+                    else "a state became huge or not finite; the model disables MuJoCo's autoreset")
             raise diverged(what, float(np.abs(state[:, self.iv:self.iv + self.nv]).max()),
                            unstable[0].strip() if unstable else said.first)
         said.say_new()
