@@ -236,6 +236,21 @@ def test_an_impossible_answer_is_rejected_whatever_its_residual():
     assert lmdp._rejection(problem, ihd, sol) is None
     assert "outside" in lmdp._rejection(problem, ihd, replace(sol, v=sol.v * 0 + q.min() / 0.1 - 1.0))
     assert "outside" in lmdp._rejection(problem, ihd, replace(sol, v=sol.v * 0 + q.max() / 0.1 + 1.0))
+    # first exit: a negative terminal cost allows negative values (the bound once read the terminal
+    # states through bitwise-negated indices and refused this valid problem in every route)
+    n = 5
+    P = np.zeros((n, n))
+    for i in range(n):
+        P[i, i], P[i, (i + 1) % n], P[i, (i - 1) % n] = .5, .25, .25
+    T = np.zeros(n, bool)
+    T[2] = True
+    P[2] = np.eye(n)[2]
+    q = np.array([0.1, 0.1, -5.0, 0.1, 0.1])
+    problem = make_problem(sp.csr_matrix(P), q, np.ones(n) / n, T).validate("fe")
+    fe = Formulation.of("fe")
+    sol = lmdp.solve(problem, fe)
+    assert float(sol.v.min()) == -5.0 and float(sol.v[[0, 1, 3, 4]].max()) < 0
+    assert "below -5" in lmdp._rejection(problem, fe, replace(sol, v=sol.v - 1.0))
 
 
 @pytest.mark.slow

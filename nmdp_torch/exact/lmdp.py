@@ -251,10 +251,8 @@ def _rejection(problem: TabularProblem, formulation: Formulation, sol: "Solution
             return f"average cost {c:.6g} below min q = {q.min():.6g} (impossible; residual {sol.residual:.3g})"
         from .sweeping import stay_cost
         stay = stay_cost(problem.indptr.numpy(), problem.indices.numpy(), problem.log_p0.numpy(), q)
-        looped = np.zeros(problem.n, bool)
-        looped[problem.edge_row.numpy()[problem.indices.numpy() == problem.edge_row.numpy()]] = True
-        if looped.any():
-            x = int(np.flatnonzero(looped)[np.argmin(stay[looped])])
+        if bool((problem.indices == problem.edge_row).any()):   # else stay_cost is q, no bound
+            x = int(np.argmin(stay))                             # +inf where a state cannot stay
             if c > stay[x] + slack(stay[x]):
                 return (f"average cost {c:.6g} above {stay[x]:.6g}, the cost of staying at state {x} "
                         f"(impossible; residual {sol.residual:.3g})")
@@ -266,11 +264,11 @@ def _rejection(problem: TabularProblem, formulation: Formulation, sol: "Solution
         if v.min() < low - scale or v.max() > high + scale:
             return f"a value outside [{low:.6g}, {high:.6g}] (impossible; residual {sol.residual:.3g})"
         return None
-    nonterminal = problem.nonterminal.numpy()
-    if formulation.first_exit and nonterminal.any() and (~nonterminal).any() and q[nonterminal].min() >= 0:
-        low = min(0.0, q[~nonterminal].min())
-        if v[nonterminal].min() < low - scale:
-            return f"a value {v[nonterminal].min():.6g} below {low:.6g} (impossible; residual {sol.residual:.3g})"
+    terminal = problem.terminal.numpy()        # a mask (problem.nonterminal is an index array)
+    if formulation.first_exit and terminal.any() and not terminal.all() and q[~terminal].min() >= 0:
+        low = min(0.0, q[terminal].min())
+        if v[~terminal].min() < low - scale:
+            return f"a value {v[~terminal].min():.6g} below {low:.6g} (impossible; residual {sol.residual:.3g})"
     return None
 
 
