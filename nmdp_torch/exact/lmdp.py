@@ -117,6 +117,15 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
     if method not in ("auto", "direct", "sweep"):
         raise ValueError(f"unknown method {method!r} (auto, direct, sweep)")
     best, failures = None, []
+
+    def renewal(guess):        # (answer, None) if it can be returned, else (answer or None, why not)
+        try:
+            sol = _ih_renewal(problem, guess=guess)
+        except (NumericalError, SingularSystemError) as e:
+            return None, str(e)
+        why = _rejection(problem, formulation, sol)
+        return sol, (None if why is None else f"{sol.method}: {why}")
+
     if method == "sweep" or (method == "auto" and problem.n > SWEEP_MIN_N):
         sol = _sweep(problem, formulation, gamma, tol)
         reason = _rejection(problem, formulation, sol)
@@ -125,12 +134,8 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
             # verified, but far from rounding: c*'s error is only bounded by the residual
             # (a 3000-state lazy ring: c = 1.3e-7 at residual 4.7e-5, where the renewal, scaled by
             # the sweeps' v, reaches 6.8e-7 with c = 1.5e-11); keep the tighter of the two
-            try:
-                polished = _ih_renewal(problem, guess=sol.v)
-            except (NumericalError, SingularSystemError):
-                polished = None
-            if polished is not None and polished.residual < sol.residual \
-                    and _rejection(problem, formulation, polished) is None:
+            polished, why = renewal(sol.v)
+            if why is None and polished.residual < sol.residual:
                 return polished
         if reason is None:
             return sol
@@ -164,15 +169,10 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
         # costs drift hundreds of nats from v over a long chain, past y's float64 range)
         guesses = [None] + ([best.v] if best is not None and bool(torch.isfinite(best.v).all()) else [])
         for guess in guesses:
-            try:
-                sol = _ih_renewal(problem, guess=guess)
-            except (NumericalError, SingularSystemError) as e:
-                failures.append(str(e))
-                continue
-            reason = _rejection(problem, formulation, sol)
-            if reason is None:
+            sol, why = renewal(guess)
+            if why is None:
                 return sol
-            failures.append(f"{sol.method}: {reason}")
+            failures.append(why)
     if problem.n <= VALUE_ITERATION_MAX_N:
         v0 = best.v if best is not None and bool(torch.isfinite(best.v).all()) else None
         sol = solve_by_iteration(problem, formulation, gamma, tol=tol, v0=v0)
@@ -288,9 +288,9 @@ def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     match v where the plain solve was representable; then log-space Newton iterates.
     """
     zero = torch.zeros_like(problem.q)
-    v, partial = _fe_scaled_solve(problem, zero)
+    v, partial, ill = _fe_scaled_solve(problem, zero)
     if v is not None:
-        return v, "z-linear-solve" + _ILL * problem.extras.pop("_fe_z_ill_conditioned", False)
+        return v, "z-linear-solve" + _ILL * ill
     # Where z was representable (near the exits) v is exact; fit the path costs to it there,
     # v ≈ α · path, and use α · path as the guess everywhere.
     path = _path_value(problem, problem.terminal.numpy())
@@ -298,17 +298,17 @@ def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
     alpha = float((partial[ok] * path[ok]).sum() / (path[ok] ** 2).sum()) if bool(ok.any()) else 1.0
     guess = alpha * path
     for newton_steps in range(8):
-        v, _ = _fe_scaled_solve(problem, guess)
+        v, _, ill = _fe_scaled_solve(problem, guess)
         if v is not None:
-            return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "") \
-                + _ILL * problem.extras.pop("_fe_z_ill_conditioned", False)
+            return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "") + _ILL * ill
         guess = evaluate_policy(problem, tilted_log_pi(problem, guess), "fe", visitation=False).v
     return guess, "newton"
 
 
-def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
-    """v from the scaled z system with guess ``s`` (see :func:`_fe_z`): (v, v) if y stayed
-    representable, else (None, v with NaN where y did not)."""
+def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor, bool]:
+    """v from the scaled z system with guess ``s`` (see :func:`_fe_z`): (v, v, ill) if y stayed
+    representable, else (None, v with NaN where y did not, False); ``ill``: the solve's
+    ‖A⁻¹‖∞ is beyond ``Z_TRUSTED_STEPS``, so its small residual does not vouch for v."""
     N = problem.nonterminal.numpy()
     T = np.flatnonzero(problem.terminal.numpy())
     P = problem.scipy_P0()
@@ -324,7 +324,7 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
         np.add.at(b, PNT.row, PNT.data * np.exp(sN[PNT.row] - qN[PNT.row] - q[T][PNT.col]))
     if not (np.all(np.isfinite(scaled)) and np.all(np.isfinite(b))):
         v[torch.from_numpy(N)] = float("nan")
-        return None, v
+        return None, v, False
     loops = PNN.row == PNN.col        # the self-loops go on the diagonal, formed without cancellation
     diag = _loop_diagonal(_mass_away(P)[N], PNN.row[loops], -qN)
     scaled = np.where(loops, 0.0, scaled)
@@ -335,6 +335,7 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
     with np.errstate(divide="ignore", invalid="ignore"):
         vN = np.where(good, sN - np.log(np.where(good, y, 1.0)), np.nan)
     v[torch.from_numpy(N)] = torch.from_numpy(vN)
+    ill = False
     if good.all() and N.size <= Z_CHECK_MAX_N:
         # ‖A⁻¹‖∞ (A an M-matrix: A⁻¹1 ≥ 0, one more solve with the same factors) bounds how far
         # rounding carries y: a smooth error of ε‖A⁻¹‖ leaves no trace in the Bellman residual
@@ -344,8 +345,8 @@ def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Te
         # cannot do better at all (its untrusted states become +inf; a 10⁵-state line ran > 30 min)
         with np.errstate(all="ignore"):
             steps = system.solve(np.ones(N.size))
-        problem.extras["_fe_z_ill_conditioned"] = not float(np.max(steps, initial=0.0)) <= Z_TRUSTED_STEPS
-    return (v if good.all() else None), v
+        ill = not float(np.max(steps, initial=0.0)) <= Z_TRUSTED_STEPS
+    return (v if good.all() else None), v, ill
 
 
 def _ih_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
@@ -506,19 +507,20 @@ def _ih_renewal_at(problem: TabularProblem, r: int | None = None,
     # ignore that series and overshoot v by ~log(1/(1 − P0(x|x))) per lazy state: 7–14 nats a
     # hop on a lazy ring, past float64's range of y beyond ~60 hops. Scaled so, each row's
     # off-diagonal entries are at most e^{c − min q} times its diagonal.
-    a = q - q.min()
-    loop_all = P.tocoo()
-    stay_diag = _loop_diagonal(_mass_away(P), loop_all.row[loop_all.row == loop_all.col], -a)
+    away = _mass_away(P)
     if guess is not None:     # an approximate v (e.g. the sweeps'): y ≈ 1 where it is close
         sv = guess.numpy() - float(guess[r])
     else:
+        a = q - q.min()
+        Pc = P.tocoo()
+        stay_diag = _loop_diagonal(away, Pc.row[Pc.row == Pc.col], -a)
         with np.errstate(divide="ignore"):
-            sv, _ = _cheapest_paths(P.tocoo(), a + np.log(stay_diag), np.arange(n) == r)
+            sv, _ = _cheapest_paths(Pc, a + np.log(stay_diag), np.arange(n) == r)
         sv = np.where(np.isfinite(sv), sv, 0.0)
     sN, qN = sv[N], q[N]
     log_w_r = np.log(row_r.data) - sv[row_r.col]
     # what does not depend on c, formed once for the ~85 solves of the bisection
-    off, loop_rows = _mass_away(P)[N], PNN.row[loops]
+    off, loop_rows = away[N], PNN.row[loops]
     log_edge = np.where(loops, -np.inf, np.log(PNN.data) + sN[PNN.row] - qN[PNN.row] - sN[PNN.col])
     into = np.flatnonzero(to_r > 0)
     log_rhs = sN[into] - qN[into] + np.log(to_r[into])
