@@ -219,13 +219,15 @@ def zero_cost_exit_ring(n: int, seed: int, low: float):
     """A ring with self-loops 0.2 and rates uniform in (low, 1) each way (a random potential),
     zero costs, state 0 the absorbing exit: v* = 0 exactly."""
     rng = np.random.default_rng(seed)
-    P = np.eye(n) * .2 + np.roll(np.eye(n), 1, 1) * rng.uniform(low, 1, n)[:, None] \
-        + np.roll(np.eye(n), -1, 1) * rng.uniform(low, 1, n)[:, None]
-    P /= P.sum(1, keepdims=True)
+    i = np.arange(n)
+    right, left = rng.uniform(low, 1, n), rng.uniform(low, 1, n)   # the same draws as the dense form had
+    total = .2 + right + left
+    P = sp.csr_matrix((np.concatenate([np.full(n, .2), right, left]) / np.tile(total, 3),
+                       (np.tile(i, 3), np.concatenate([i, (i + 1) % n, (i - 1) % n]))), shape=(n, n)).tolil()
+    P[0, :] = 0
+    P[0, 0] = 1
     T = np.zeros(n, bool)
     T[0] = True
-    P[0] = 0
-    P[0, 0] = 1
     return make_problem(sp.csr_matrix(P), np.zeros(n), np.ones(n) / n, T).validate("fe")
 
 
@@ -270,13 +272,11 @@ def test_ih_optimum_with_costs_0_and_1e4_side_by_side():
     assert sol.residual <= 1e-12 * max(1.0, float(sol.v.abs().max()))
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=NumericalError,
-                   reason="IHD at γ = 1 − 1e-10 above GTH_MAX_N states: the sweeps contract by γ per sweep, "
-                          "every evaluation's LU is untrusted (+inf), value iteration runs out: refused")
-def test_ihd_gamma_near_one_above_the_gth_size_equal_costs():
+def test_ihd_gamma_near_one_on_a_long_ring_equal_costs():
     """All costs 2.5 on a 2600-state ring: v = 2.5/(1 − γ) = 2.5e10 exactly (the passive
-    policy is optimal, its KL 0). ~25 s before it raises."""
+    policy is optimal, its KL 0). The sweeps contract by γ per sweep and every evaluation's
+    LU is untrusted at 1/(1 − γ) = 1e10 steps; the dense GTH stopped at 2500 unknowns, so this
+    was refused after ~25 s. Band GTH (bandwidth 2 after renumbering) evaluates it exactly."""
     n = 2600
     P, _ = ring(n, 0)
     gamma = 1 - 1e-10
@@ -330,7 +330,9 @@ def test_nmdp_discounted_infimum_near_gamma_one():
 
 
 @pytest.mark.xfail(strict=True, reason="average cost: the z-space eigenvector's smooth error (spread 1.6e-8 where "
-                                       "v* = 0; 2.7e-6 at 2500 states) is accepted on its Bellman residual (4e-16)")
+                                       "v* = 0; 2.7e-6 at 2500 states) is accepted on its Bellman residual (4e-16); "
+                                       "Newton steps from it do not help: the KL of a policy rounded to 1e-16, times "
+                                       "the ~1e9-step mixing time, is already 1e-7 of v (measured)")
 def test_ih_equal_costs_on_a_ring_of_random_rates_has_zero_differential_value():
     """All costs 2.5: c* = 2.5 and v* = 0 exactly (the passive policy is optimal, its KL 0);
     the ring's random rates make its mixing time beyond 1e10 steps (as in the FE test above)."""
@@ -345,10 +347,11 @@ def test_ih_equal_costs_on_a_ring_of_random_rates_has_zero_differential_value():
     assert float(sol.v.max() - sol.v.min()) < 1e-10, sol.method
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="FE z solve above Z_CHECK_MAX_N (1000) unknowns is not checked for its "
-                                       "conditioning: v = 0.19 where v* = 0, accepted on a 4e-16 residual")
-def test_fe_zero_costs_on_a_2500_state_ring_of_random_rates_is_zero():
-    """As the 800-state case above, at 2500 states (rates uniform in (0.2, 1) each way)."""
-    sol = lmdp.solve(zero_cost_exit_ring(2500, 0, low=.2), "fe")
+@pytest.mark.parametrize("n, low", [(2500, .2), (20000, .05)])
+def test_fe_zero_costs_on_long_rings_of_random_rates_are_zero(n, low):
+    """As the 800-state case above, at 2500 and 20 000 states. The pivoted LU's smooth error
+    (v = 0.19 where v* = 0 at 2500 states, on a 4e-16 residual) was past its conditioning
+    check's size; GTH elimination (exact/gth.py: bandwidth 2 on a ring) has no such error."""
+    sol = lmdp.solve(zero_cost_exit_ring(n, 0, low=low), "fe")
+    assert sol.method == "gth-z-solve"
     assert float(sol.v.abs().max()) < 1e-12, sol.method

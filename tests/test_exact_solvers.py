@@ -53,21 +53,28 @@ def test_optimum_beats_random_policies(form):
 
 def test_z_space_matches_log_space_newton():
     p = grid_world(9, 9, layout="rooms", formulation="fe").validate("fe")
-    z = lmdp.solve(p, "fe")
-    assert z.method == "z-linear-solve"
+    sol = lmdp.solve(p, "fe")
+    assert sol.method == "gth-z-solve"
+    z, label = lmdp._fe_z(p)                     # the pivoted-LU route, where GTH does not apply
+    assert label == "z-linear-solve"
     newton = lmdp._newton(p, "fe", None, lmdp._passive_value(p, "fe", None), 1e-12, 100, "newton")
-    assert torch.allclose(newton.v, z.v, rtol=1e-10, atol=1e-10)
+    assert torch.allclose(newton.v, z, rtol=1e-10, atol=1e-10)
+    assert torch.allclose(newton.v, sol.v, rtol=1e-10, atol=1e-10)
 
 
 def test_underflowing_desirability_is_solved_by_scaling():
     # v of several hundred nats: plain z = e^{-v} underflows; the scaled z solve does not,
     # and agrees with log-space Newton from the passive policy
     p = grid_world(3, 200, step_cost=3.0, formulation="fe").validate("fe")
-    sol = lmdp.solve(p, "fe")
-    assert sol.method.startswith("scaled-z-solve") and float(sol.v.max()) > 745
-    assert lmdp.bellman_residual(p, sol.v, "fe").abs().max() <= 1e-12 * float(sol.v.max())
+    v, label = lmdp._fe_z(p)                     # the pivoted-LU route, where GTH does not apply
+    assert label.startswith("scaled-z-solve") and float(v.max()) > 745
+    assert lmdp.bellman_residual(p, v, "fe").abs().max() <= 1e-12 * float(v.max())
     newton = lmdp._newton(p, "fe", None, lmdp._passive_value(p, "fe", None), 1e-13, 100, "newton")
-    assert torch.allclose(newton.v, sol.v, rtol=1e-11)
+    assert torch.allclose(newton.v, v, rtol=1e-11)
+    # GTH's log-space substitutions need no scaling guess at all
+    sol = lmdp.solve(p, "fe")
+    assert sol.method == "gth-z-solve"
+    assert torch.allclose(newton.v, sol.v, rtol=1e-12)
 
 
 @pytest.mark.parametrize("form", FORMS)

@@ -24,8 +24,9 @@ singular, and a plain solve then returns any number, negative ones included. So:
   of what remains is measured: ‖(I − P̂)⁻¹‖∞ = max of the expected number of jumps to exit,
   t = (I − P̂)⁻¹ 1. Where t·ε is not small (a nearly closed class), the sparse solve cannot be
   trusted and the system is re-solved by GTH elimination (subtraction-free, accurate
-  componentwise however ill-conditioned; dense, up to ``GTH_MAX_N`` unknowns), or, above
-  that, those states get v = +inf: an upper bound, never a value below the true one.
+  componentwise however ill-conditioned; in a band after reverse Cuthill–McKee renumbering,
+  exact/gth.py, within its work and memory caps), or, beyond them, those states get v = +inf:
+  an upper bound, never a value below the true one.
 * IH above ``DEFLATED_MIN_N`` states is first solved through the deflated generator
   L + 1wᵀ (MATH.md §2a), whose conditioning is the mixing time rather than the return time
   to one pinned state; only a verified answer is kept, otherwise a state is pinned. A sparse
@@ -47,17 +48,17 @@ from ..formulation import Formulation
 from ..problems.tabular import TabularProblem, reachable_to
 from ..problems.successors import segment_logsumexp
 from . import linalg
+from .gth import GTHFactors, GTHZeroPivot, gth_plan
 from .linalg import FactorizationTooLarge, SingularSystemError, SparseSystem
 
-GTH_MAX_N = 2500          # dense GTH fallback up to this many unknowns (~5 s)
 MAX_JUMPS = 1e10          # expected jumps to exit above which the sparse solve is not trusted
-GTH_PREFERRED_JUMPS = 1e6  # ... and above which GTH solves instead, up to GTH_ACCURATE_MAX_N unknowns
-GTH_ACCURATE_MAX_N = 500   # GTH for accuracy alone (not trust) only this small: 0.3 s, where 2500 took 90-125 s per
-                           # evaluation at load 4 (an IHD solve at γ = 1 − 1e-8 on 2500 states: 125 s)
+GTH_PREFERRED_JUMPS = 1e6  # ... and above which GTH solves instead, where it costs at most GTH_ACCURATE_MAX_WORK
+GTH_ACCURATE_MAX_WORK = 2e9   # GTH for accuracy alone (not trust) up to this many multiply-adds (~2 s);
+                              # as the fallback for trust, up to gth.GTH_MAX_WORK
 VERIFY_TOL = 1e-10        # componentwise backward error a solve must reach
 FORWARD_TOL = 1e-8        # relative forward-error bound a value must meet, else the LU, else +inf
 WELL_CONDITIONED = 1e4    # expected jumps below which an LU answer needs no forward-error check
-DISCOUNT_LU_MAX_HORIZON = 1e6   # IHD: 1/(1 − γ) above which GTH, not the LU, solves (up to GTH_MAX_N)
+DISCOUNT_LU_MAX_HORIZON = 1e6   # IHD: 1/(1 − γ) above which GTH, not the LU, solves (where GTH is cheap)
 
 
 class NumericalError(RuntimeError):
@@ -285,6 +286,7 @@ class _ExitSystem:
         self.sparse = SparseSystem(self.A)
         self._trusted: bool | None = None
         self._gth = None
+        self._plan = None
         self.bad = np.zeros(self.keep.size, dtype=bool)   # states beyond trust, set to +inf
         self.method = "sparse"
 
@@ -296,8 +298,8 @@ class _ExitSystem:
             return
         if self.gamma < 1.0 or self.keep.size == 0:
             self._trusted = True
-            if self.gamma < 1.0 and 0 < self.keep.size <= GTH_ACCURATE_MAX_N and \
-                    1.0 / (1.0 - self.gamma) > DISCOUNT_LU_MAX_HORIZON:
+            if self.gamma < 1.0 and 0 < self.keep.size and 1.0 / (1.0 - self.gamma) > DISCOUNT_LU_MAX_HORIZON \
+                    and self._gth_within(GTH_ACCURATE_MAX_WORK):
                 # the LU sees the exit rate 1 − γ only through I − γP̂'s rounded entries (eps
                 # each), which it loses to cancellation (measured: 7e-9 relative at
                 # γ = 1 − 1e-8); GTH is given the exit rates themselves
@@ -317,21 +319,30 @@ class _ExitSystem:
         """Expected jumps to exit up to which the LU is trusted: its error grows like ε × jumps
         (measured: 1.2e-7 relative in an average-cost v at ~1e9 jumps between returns), so where
         GTH can take the system it does so above ``GTH_PREFERRED_JUMPS``."""
-        return GTH_PREFERRED_JUMPS if self.keep.size <= GTH_ACCURATE_MAX_N else MAX_JUMPS
+        return GTH_PREFERRED_JUMPS if self._gth_within(GTH_ACCURATE_MAX_WORK) else MAX_JUMPS
+
+    def _gth_within(self, max_work: float | None = None) -> bool:
+        """Can GTH factor this system (within its caps, and ``max_work`` if given)?"""
+        if self._plan is None:
+            self._plan = gth_plan(self.A)
+        return self._plan.feasible and (max_work is None or self._plan.work <= max_work)
 
     def _use_fallback(self, jumps) -> None:
-        """GTH when the sparse solve cannot be trusted; beyond GTH_MAX_N, +inf at the states
+        """GTH when the sparse solve cannot be trusted; beyond GTH's caps, +inf at the states
         whose expected exit time is beyond trust."""
         self._trusted = False
         m = self.keep.size
-        if m <= GTH_MAX_N:
+        if self._gth_within():
             if self._gth is None:
-                self._gth = gth_factor(self.A.toarray(), self.exit_rate[self.keep] / self.Dk)
+                try:
+                    self._gth = GTHFactors(self.A, self.exit_rate[self.keep] / self.Dk, self._plan)
+                except GTHZeroPivot as e:
+                    raise NumericalError(str(e)) from None
             self.method = "gth"
             return
         if jumps is None:
             raise NumericalError(f"a policy-evaluation system of {m} states is singular to working precision "
-                                 "and too large for the exact (GTH) fallback")
+                                 f"and too large for the exact (GTH) fallback (bandwidth {self._plan.beta})")
         self.bad = ~np.isfinite(jumps) | (jumps > MAX_JUMPS) | (jumps < 1.0 - 1e-9)
         self.method = "sparse+inf"
 
@@ -346,16 +357,16 @@ class _ExitSystem:
                 return x
         self._check_conditioning()
         if self._gth is not None:
-            return gth_solve(*self._gth, rhs, transpose=transpose)
+            return self._gth.solve(rhs, transpose=transpose)
         try:
             x = self.sparse.solve(rhs, transpose=transpose, x0=x0)
         except SingularSystemError:
             x = np.full_like(rhs, np.nan)
         good = ~self.bad
         if not (np.all(np.isfinite(x[good])) and self.sparse.backward_error <= VERIFY_TOL):
-            if self.keep.size <= GTH_MAX_N:
+            if self._gth_within():
                 self._use_fallback(None)
-                return gth_solve(*self._gth, rhs, transpose=transpose)
+                return self._gth.solve(rhs, transpose=transpose)
             raise NumericalError(f"a policy-evaluation system of {self.keep.size} states failed its residual "
                                  f"check (componentwise backward error {self.sparse.backward_error:.2e})")
         return x
@@ -380,9 +391,9 @@ class _ExitSystem:
         xk = self._solve(bk, transpose=False, x0=None if x0 is None else x0[self.keep])
         while self._gth is None and np.all(b >= 0) and not np.all(xk[~self.bad] >= bk[~self.bad] * (1 - 1e-9)):
             # non-negative data forces x ≥ b̂ (x = b̂ + P̂x, x ≥ 0): a violation is a wrong solve
-            if self.keep.size <= GTH_MAX_N:
+            if self._gth_within():
                 self._use_fallback(None)
-                xk = gth_solve(*self._gth, bk)
+                xk = self._gth.solve(bk)
             elif self.sparse.last_backend != "direct":
                 # an iterative answer with a small backward error can still be far off on a
                 # nearly singular system: start again with the LU (whose trust checks follow)
@@ -446,11 +457,11 @@ class _ExitSystem:
                 xk, loose = x_lu, ~self.bad & ~(bound <= FORWARD_TOL * np.abs(x_lu))
             except (FactorizationTooLarge, NumericalError):   # no LU at this size: +inf where loose
                 self.sparse, (self._trusted, self.bad, self.method) = iterative, kept
-        if loose.any() and self.keep.size <= GTH_MAX_N:
-            # small enough for GTH, which is accurate at any conditioning: its answer, not +inf
+        if loose.any() and self._gth_within():
+            # within GTH's caps, which is accurate at any conditioning: its answer, not +inf
             # (measured: a zero-cost state escaping with 3e-10 per step made Π*'s J = inf)
             self._use_fallback(None)
-            return gth_solve(*self._gth, bk)
+            return self._gth.solve(bk)
         if loose.any():
             self.bad |= loose
             self.method = "sparse+inf"
@@ -475,55 +486,6 @@ class _ExitSystem:
         infinite = self.infinite.copy()
         infinite[self.keep[self.bad]] = True
         return infinite
-
-
-def gth_factor(A: np.ndarray, exit_prob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """LU of the M-matrix A = I − P̂ by Grassmann–Taksar–Heyman elimination.
-
-    A's off-diagonal entries are ≤ 0 and its row sums are the exit probabilities
-    ``exit_prob`` ≥ 0 (given, not recomputed). Each pivot is recomputed as exit + Σ|off| of
-    its Schur-complement row, and every update adds numbers of one sign, so L and U are
-    accurate componentwise whatever the conditioning. Returns L (unit lower) and U.
-    """
-    S = A.astype(np.float64, copy=True)
-    e = exit_prob.astype(np.float64, copy=True)
-    m = S.shape[0]
-    L = np.eye(m)
-    U = np.zeros((m, m))
-    np.fill_diagonal(S, 0.0)   # diagonals are always recomputed
-    for k in range(m):
-        piv = e[k] - S[k, k + 1:].sum()          # S off-diagonals are ≤ 0
-        if piv <= 0:
-            raise NumericalError("GTH: the chain restricted to these states never exits (zero pivot)")
-        U[k, k] = piv
-        U[k, k + 1:] = S[k, k + 1:]
-        l = S[k + 1:, k] / piv                    # ≤ 0
-        L[k + 1:, k] = l
-        S[k + 1:, k + 1:] -= np.outer(l, S[k, k + 1:])   # adds non-positive terms off the diagonal
-        e[k + 1:] -= l * e[k]                     # adds non-negative terms
-        idx = np.arange(k + 1, m)
-        S[idx, idx] = 0.0
-    return L, U
-
-
-def gth_solve(L: np.ndarray, U: np.ndarray, b: np.ndarray, transpose: bool = False) -> np.ndarray:
-    """Solve with GTH factors; b is split into its signs so each triangular solve is
-    subtraction-free."""
-    from scipy.linalg import solve_triangular
-    out = np.zeros_like(b, dtype=np.float64)
-    for sign in (1.0, -1.0):
-        part = np.maximum(sign * b, 0.0)
-        if not part.any():
-            continue
-        if transpose:   # Aᵀ = Uᵀ Lᵀ
-            y = solve_triangular(U, part, trans="T", lower=False, check_finite=False)
-            x = solve_triangular(L, y, trans="T", lower=True, unit_diagonal=True, check_finite=False)
-        else:
-            y = solve_triangular(L, part, lower=True, unit_diagonal=True, check_finite=False)
-            x = solve_triangular(U, y, lower=False, check_finite=False)
-        with np.errstate(over="ignore", invalid="ignore"):   # values past float64: the caller flags them
-            out += sign * x
-    return out
 
 
 DEFLATED_MIN_N = 2_000     # above this many states IH tries the deflated Krylov solve first

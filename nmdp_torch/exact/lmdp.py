@@ -117,6 +117,16 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
     if method not in ("auto", "direct", "sweep"):
         raise ValueError(f"unknown method {method!r} (auto, direct, sweep)")
     best, failures = None, []
+    if formulation.first_exit and method != "sweep":
+        with np.errstate(all="ignore"):
+            v = _fe_gth(problem)
+        if v is not None:
+            sol = _newton(problem, formulation, gamma, v, tol, max_newton, "gth-z-solve")
+            reason = _rejection(problem, formulation, sol)
+            if reason is None:
+                return sol
+            failures.append(f"{sol.method}: {reason}")
+            best = sol
 
     def renewal(guess):        # (answer, None) if it can be returned, else (answer or None, why not)
         try:
@@ -303,6 +313,69 @@ def _fe_z(problem: TabularProblem) -> tuple[torch.Tensor, str]:
             return v, "scaled-z-solve" + (f" after {newton_steps} newton" if newton_steps else "") + _ILL * ill
         guess = evaluate_policy(problem, tilted_log_pi(problem, guess), "fe", visitation=False).v
     return guess, "newton"
+
+
+GTH_FIRST_MAX_WORK = 2e9   # FE: GTH before any other route up to this many multiply-adds (~2 s)
+ROW_SCALE_MAX_LOG = 700.0  # rows of the z system are scaled by e^{min(q, this)}
+
+
+def _fe_gth(problem: TabularProblem, max_work: float = GTH_FIRST_MAX_WORK) -> torch.Tensor | None:
+    """First exit by GTH elimination of the z system (exact/gth.py), solved in log space.
+
+    z_N = e^{−q_N} ⊙ (P0_NN z_N + P0_N𝒯 e^{−q_𝒯}) is an M-matrix system whose row sums, the
+    exit rates 1 − e^{−q} Σ_N P0 = −expm1(−q) + e^{−q} P0(x → 𝒯), are formed from the edges to
+    full relative precision (P0's rows taken as exactly stochastic), so GTH solves it
+    componentwise to ~nε whatever its conditioning: a zero-cost ring whose exit takes 10¹⁵
+    steps, where the pivoted LU's smooth error of ε × that survived a 4e-16 residual (v = 0.19
+    where v* = 0 at 2500 states). The substitutions run in log space, so z = e^{−v} needs no
+    scaling guess however far it underflows. Row i is scaled by e^{min(q_i, 700)} to keep its
+    entries O(1). None where it does not apply: an exit rate < 0 (q < 0 with too little mass
+    to 𝒯), a coupling e^{−q} P0 below float64's range, or a band beyond ``max_work``."""
+    from .gth import GTHFactors, GTHZeroPivot, gth_plan, solve_log
+    terminal = problem.terminal.numpy()
+    N = np.flatnonzero(~terminal)
+    if N.size == 0 or not terminal.any():
+        return None
+    P = problem.scipy_P0()
+    q = problem.q.numpy()
+    qN = q[N]
+    PN = P[N].tocoo()
+    into_N = ~terminal[PN.col]
+    local = -np.ones(problem.n, dtype=np.int64)
+    local[N] = np.arange(N.size)
+    log_r = np.minimum(qN, ROW_SCALE_MAX_LOG)
+    shrink = np.exp(log_r - qN)                       # e^{−(q − min(q, 700))} ≤ 1
+    off = into_N & (PN.row != local[PN.col])
+    rows, cols = PN.row[off], local[PN.col[off]]
+    coupling = PN.data[off] * shrink[rows]
+    if np.any((coupling == 0) & (PN.data[off] > 0)):
+        return None
+    to_exit = np.bincount(PN.row[~into_N], PN.data[~into_N], N.size)
+    with np.errstate(over="ignore"):
+        exit_rate = np.exp(log_r) * -np.expm1(-qN) + shrink * to_exit
+    if not (np.all(np.isfinite(exit_rate)) and np.all(exit_rate >= 0)):
+        return None
+    A = sp.csr_matrix((-coupling, (rows, cols)), shape=(N.size, N.size))
+    plan = gth_plan(A)
+    if not (plan.feasible and plan.work <= max_work):
+        return None
+    try:
+        factors = GTHFactors(A, exit_rate, plan)
+    except GTHZeroPivot:
+        return None
+    # log b = log r − q + log Σ_𝒯 P0 e^{−q_𝒯}
+    T = ~into_N
+    log_b = np.full(N.size, -np.inf)
+    if T.any():
+        terms = torch.from_numpy(np.log(PN.data[T]) - q[PN.col[T]])
+        log_b = segment_logsumexp(terms, torch.from_numpy(PN.row[T]), N.size).numpy()
+    log_b = log_b + log_r - qN
+    log_z = solve_log(factors, log_b)
+    if not np.all(np.isfinite(log_z)):
+        return None
+    v = problem.q.clone()
+    v[torch.from_numpy(N)] = torch.from_numpy(-log_z)
+    return v
 
 
 def _fe_scaled_solve(problem: TabularProblem, s: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor, bool]:
