@@ -123,6 +123,9 @@ def test_evaluation_through_amg_matches_the_lu(policy, monkeypatch):
     if policy == "trapped":
         assert np.all(big.v.numpy() >= small.v.numpy() * (1 - 1e-9))
         assert big.objective >= small.objective * (1 - 1e-9)
+        # the states the LU gives up on are +inf here too: an iterative answer with a small
+        # backward error once valued some of them at ~100 (the forward-error bound catches it)
+        assert not torch.isfinite(big.v[~torch.isfinite(small.v)]).any()
         return
     # the pocket's exit time (~10⁹ steps) is the condition number: both answers carry ~1e-7
     rtol = 1e-6 if policy == "nearly-trapped" else 1e-9

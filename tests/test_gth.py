@@ -95,3 +95,23 @@ def test_plan_costs_and_refusals():
     dense = sp.csr_matrix(np.ones((3000, 3000)) - 3001 * np.eye(3000))
     plan = gth_plan(dense)
     assert plan.beta == 2999 and plan.work > 8e9
+
+
+def test_first_exit_takes_gth_past_its_cheap_size_only_where_the_exits_are_rare(monkeypatch):
+    """With every exit rate −expm1(−q) + e^{−q} P0(x → 𝒯) ≥ 1e-6, ‖A⁻¹‖∞ ≤ 1e6 and the other
+    routes are accurate, so GTH runs first only while cheap; where states cost ~0 it runs up to
+    its own caps. (The cheap size is set to 0 here so that a small grid stands for a large one.)"""
+    import torch
+
+    from nmdp_torch.exact import lmdp
+    from nmdp_torch.problems.gridworld import grid_world
+    monkeypatch.setattr(lmdp, "GTH_FIRST_MAX_WORK", 0.0)
+    costly = grid_world(12, 12, formulation="fe").validate("fe")
+    assert float(costly.q[costly.nonterminal].min()) > 1e-3
+    assert lmdp._fe_gth(costly) is None
+    assert lmdp.solve(costly, "fe").method != "gth-z-solve"
+    free = grid_world(12, 12, formulation="fe")
+    free.q = torch.zeros_like(free.q)
+    free = free.validate("fe")
+    sol = lmdp.solve(free, "fe")
+    assert sol.method == "gth-z-solve" and float(sol.v.abs().max()) < 1e-13

@@ -319,7 +319,7 @@ GTH_FIRST_MAX_WORK = 2e9   # FE: GTH before any other route up to this many mult
 ROW_SCALE_MAX_LOG = 700.0  # rows of the z system are scaled by e^{min(q, this)}
 
 
-def _fe_gth(problem: TabularProblem, max_work: float = GTH_FIRST_MAX_WORK) -> torch.Tensor | None:
+def _fe_gth(problem: TabularProblem) -> torch.Tensor | None:
     """First exit by GTH elimination of the z system (exact/gth.py), solved in log space.
 
     z_N = e^{−q_N} ⊙ (P0_NN z_N + P0_N𝒯 e^{−q_𝒯}) is an M-matrix system whose row sums, the
@@ -330,7 +330,10 @@ def _fe_gth(problem: TabularProblem, max_work: float = GTH_FIRST_MAX_WORK) -> to
     where v* = 0 at 2500 states). The substitutions run in log space, so z = e^{−v} needs no
     scaling guess however far it underflows. Row i is scaled by e^{min(q_i, 700)} to keep its
     entries O(1). None where it does not apply: an exit rate < 0 (q < 0 with too little mass
-    to 𝒯), a coupling e^{−q} P0 below float64's range, or a band beyond ``max_work``."""
+    to 𝒯), a coupling e^{−q} P0 below float64's range, or a band too costly: beyond
+    ``GTH_FIRST_MAX_WORK`` where every unscaled exit rate is ≥ 1/``Z_TRUSTED_STEPS`` (then
+    ‖A⁻¹‖∞ ≤ 1/min exit and the other routes are accurate too), beyond GTH's own caps where
+    some is not (states that cost ~0 and rarely exit: the ill-conditioned case)."""
     from .gth import GTHFactors, GTHZeroPivot, gth_plan, solve_log
     terminal = problem.terminal.numpy()
     N = np.flatnonzero(~terminal)
@@ -357,7 +360,9 @@ def _fe_gth(problem: TabularProblem, max_work: float = GTH_FIRST_MAX_WORK) -> to
         return None
     A = sp.csr_matrix((-coupling, (rows, cols)), shape=(N.size, N.size))
     plan = gth_plan(A)
-    if not (plan.feasible and plan.work <= max_work):
+    # A⁻¹ ≥ 0 and A 1 = exit, so ‖A⁻¹‖∞ ≤ 1 / min exit (for the unscaled rows, exit/r)
+    well_conditioned = float(np.min(exit_rate * np.exp(-log_r))) * Z_TRUSTED_STEPS >= 1.0
+    if not (plan.feasible and (plan.work <= GTH_FIRST_MAX_WORK or not well_conditioned)):
         return None
     try:
         factors = GTHFactors(A, exit_rate, plan)
