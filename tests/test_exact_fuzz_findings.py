@@ -355,3 +355,49 @@ def test_fe_zero_costs_on_long_rings_of_random_rates_are_zero(n, low):
     sol = lmdp.solve(zero_cost_exit_ring(n, 0, low=low), "fe")
     assert sol.method == "gth-z-solve"
     assert float(sol.v.abs().max()) < 1e-12, sol.method
+
+
+def sparse_random_graph(n: int, deg: int, seed: int) -> sp.csr_matrix:
+    """deg random successors per state, a ring for irreducibility, self-loops; rates in (0.05, 1)."""
+    rng = np.random.default_rng(seed)
+    rows = np.concatenate([np.repeat(np.arange(n), deg), np.arange(n), np.arange(n)])
+    cols = np.concatenate([rng.integers(0, n, n * deg), (np.arange(n) + 1) % n, np.arange(n)])
+    P = sp.csr_matrix((rng.uniform(.05, 1, rows.size), (rows, cols)), shape=(n, n))
+    P.sum_duplicates()
+    return sp.csr_matrix(sp.diags(1 / np.asarray(P.sum(1)).ravel()) @ P)
+
+
+def test_ihd_near_gamma_one_is_not_accepted_on_a_residual_that_cannot_bound_its_error():
+    """γ = 1 − 1e-10 on a 2500-state random graph, costs uniform in (0, 5): the sweeps' v had a
+    residual of 0.003 (within 1e-9 × max|v| = 4.7) while its error can be residual/(1 − γ):
+    J(1 − γ) came out 4.7e-5 off the average-cost optimum c*. Now only Newton's exact
+    evaluations certify v there. (1 − γ)v_γ = c* + (1 − γ)h* + O((1 − γ)²), so |J(1 − γ) − c*|
+    is at most ~(1 − γ) max|h*| ≈ 2e-9 here."""
+    n, gamma = 2500, 1 - 1e-10
+    P = sparse_random_graph(n, 4, 0)
+    q = np.random.default_rng(5).uniform(0, 5, n)
+    ih = lmdp.solve(make_problem(P, q, np.ones(n) / n, np.zeros(n, bool)).validate("ih"), "ih")
+    sol = lmdp.solve(make_problem(P, q, np.ones(n) / n, np.zeros(n, bool)).validate("ihd", gamma), "ihd", gamma)
+    bound = (1 - gamma) * (float(ih.v.abs().max()) + 1.0)
+    assert abs(sol.objective * (1 - gamma) - ih.rho) < bound, sol.method
+    assert sol.by_step and "newton" in sol.method
+
+
+def test_ihd_evaluation_near_gamma_one_beyond_gth_splits_off_the_average_cost(monkeypatch):
+    """Where GTH is beyond its caps (here: switched off, so that 400 states stand for 8000) the
+    LU's IHD answer at γ = 1 − 1e-10 fails its forward-error check and used to become +inf;
+    v = ρ/(1 − γ) + h with (I − γΠ)h = c − ρ1 is accurate. Reference: the same evaluation by GTH."""
+    from nmdp_torch.exact import gth
+    n, gamma = 400, 1 - 1e-10
+    P = sparse_random_graph(n, 4, 1)
+    rng = np.random.default_rng(2)
+    prob = make_problem(P, rng.uniform(0, 5, n), rng.dirichlet(np.ones(n)), np.zeros(n, bool)).validate("ihd", gamma)
+    lp = lmdp.tilted_log_pi(prob, torch.as_tensor(rng.normal(0, 3, n)))
+    ref = evaluate_policy(prob, lp, "ihd", gamma)
+    assert ref.method == "gth"
+    monkeypatch.setattr(gth, "GTH_MAX_WORK", 0.0)
+    ev = evaluate_policy(prob, lp, "ihd", gamma)
+    assert ev.method.startswith("average-cost split"), ev.method
+    assert float(np.max(np.abs(ev.v.numpy() / ref.v.numpy() - 1))) < 1e-12
+    assert float(np.max(np.abs(ev.mu.numpy() / ref.mu.numpy() - 1))) < 1e-10
+    assert abs(ev.objective / ref.objective - 1) < 1e-12

@@ -149,6 +149,10 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
         m0 = None if mu_guess is None else mu_guess.numpy()
         sol = chain.exit_solve(every, cn, visit_source=mu0 if visitation else None, gamma=formulation.gamma, x0=x0,
                                visits0=m0)
+        if sol.method.endswith("+inf") and 1.0 / (1.0 - formulation.gamma) > DISCOUNT_LU_MAX_HORIZON:
+            split = _discounted_by_average_cost(problem, chain, c, formulation.gamma, visitation)
+            if split is not None:
+                return split
         v, mu = sol.x, (sol.visits if visitation else np.full(n, np.nan))
         return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v), method=sol.method)
     if formulation.first_exit:
@@ -170,6 +174,57 @@ def evaluate_policy(problem: TabularProblem, log_pi: torch.Tensor, formulation: 
     if formulation.average_cost:
         return _average_cost(problem, chain, c)
     raise ValueError(f"formulation {formulation} has no policy evaluation here (fe, ihd, ih)")
+
+
+def _discounted_by_average_cost(problem: TabularProblem, chain: "_Chain", c: torch.Tensor, gamma: float,
+                                visitation: bool) -> PolicyEvaluation | None:
+    """IHD near γ = 1 where the LU cannot be trusted and GTH is too costly (an expander of 8000
+    states at γ = 1 − 1e-8): v = ρ/(1 − γ)·1 + h, with ρ = μ·c the policy's average cost (μ its
+    stationary distribution) and (I − γΠ) h = c − ρ1 (MATH.md §2).
+
+    The identity holds for any ρ, since (I − γΠ)1 = (1 − γ)1; this ρ makes the right-hand side
+    orthogonal to μ, the direction in which I − γΠ is nearly singular, so h is of the order of
+    |c| × the mixing time instead of |c|/(1 − γ). The LU loses the exit rate 1 − γ to rounding
+    (a relative perturbation ε/(1 − γ) of it), which now moves h's component along μ, not v's
+    leading term ρ/(1 − γ): v's relative error drops from ~ε/(1 − γ) to ~ε. Visits likewise:
+    m = (Σμ0) μ/(1 − γ) + g, (I − γΠ)ᵀ g = μ0 − (Σμ0) μ. Each part is checked (the
+    forward-error bound A⁻¹|r| against |v|); None if the average-cost evaluation fails (a
+    multichain policy) or a check does, and the caller keeps its +inf."""
+    try:
+        ih = _average_cost(problem, chain, c)
+    except (NumericalError, SingularSystemError):
+        return None
+    rho, mu_stat = float(ih.rho), ih.mu.numpy()
+    n = problem.n
+    cn, mu0 = c.numpy(), problem.mu0.numpy()
+    system = chain.exit_system(np.arange(n), gamma)
+    if system.keep.size != n:
+        return None
+    lead = rho / (1.0 - gamma)
+    b = cn - rho
+    try:
+        h = system.values(b)
+    except (NumericalError, SingularSystemError):
+        return None
+    v = lead + h
+    if system.bad.any() or not np.all(np.isfinite(v)):
+        return None
+    bound = system._forward_bound(b / system.Dk, h)
+    if not np.all(bound <= FORWARD_TOL * np.abs(v)):
+        return None
+    mu = np.full(n, np.nan)
+    if visitation:
+        total = float(mu0.sum())
+        try:
+            g = system.visits(mu0 - total * mu_stat)
+        except (NumericalError, SingularSystemError):
+            return None
+        mu = total * mu_stat / (1.0 - gamma) + g
+        if not (np.all(np.isfinite(mu)) and np.all(mu >= -FORWARD_TOL * np.abs(mu).max())):
+            return None
+        mu = np.maximum(mu, 0.0)
+    t = torch.as_tensor
+    return PolicyEvaluation(t(v), t(mu), c, float(mu0 @ v), method=f"average-cost split ({system.method}, {ih.method})")
 
 
 class EvaluationCache:

@@ -51,6 +51,8 @@ class Solution:
     iterations: int           # Newton (soft policy iteration) steps taken
     method: str
     rho: float | None = None  # IH: c*
+    by_step: bool = False     # IHD: v is a Newton iterate (an exact policy evaluation) judged by its step,
+                              # not by the residual, which bounds its error only to residual/(1 − γ)
 
 
 def gbar(formulation: Formulation | str, gamma: float | None = None) -> float:
@@ -154,6 +156,8 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
     if problem.n <= DIRECT_MAX_N:
         starts = {"fe": [lambda: _fe_z(problem)], "ih": [lambda: _ih_z(problem)],
                   "ihd": [lambda: (problem.q.clone(), "newton")]}[formulation.name]
+        if formulation.discounted and best is not None and bool(torch.isfinite(best.v).all()):
+            starts.insert(0, lambda: (best.v.clone(), "sweep"))   # close already: Newton certifies it
     else:   # no sparse LU at this size: Newton (AMG / Krylov solves) from the best iterate so far
         starts = [lambda: (best.v.clone(), "sweep")] if best is not None else []
     starts.append(lambda: (_passive_value(problem, formulation, gamma), "passive"))
@@ -269,6 +273,13 @@ def _rejection(problem: TabularProblem, formulation: Formulation, sol: "Solution
         return None
     v = sol.v.numpy()
     scale = ACCEPT * max(1.0, float(np.abs(v).max()))
+    if formulation.discounted and not sol.by_step and sol.residual > scale * (1.0 - formulation.gamma):
+        # the Bellman map contracts by γ: a residual r bounds v's error only by r/(1 − γ), and
+        # float64 rounds the residual to ~ε|v| (sweeps at γ = 1 − 1e-10 on an 8000-state graph:
+        # residual 0.0048 passed the plain check, and J(1 − γ) was 1e-4 off c*); only Newton's
+        # exact evaluations can certify v there
+        return (f"residual {sol.residual:.3g} bounds v's error only by {sol.residual / (1.0 - formulation.gamma):.3g} "
+                f"at γ = {formulation.gamma!r}")
     if formulation.discounted:
         low, high = q.min() / (1 - formulation.gamma), q.max() / (1 - formulation.gamma)
         if v.min() < low - scale or v.max() > high + scale:
@@ -782,7 +793,7 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         objective = float(problem.mu0 @ v)
     method = method if it == 0 else f"{method}+newton" if method != "newton" else "newton"
     return Solution(v=v, tilt=g * v, objective=objective, log_pi=log_pi, residual=res,
-                    iterations=it, method=method, rho=rho)
+                    iterations=it, method=method, rho=rho, by_step=formulation.discounted and it > 0)
 
 
 def solve_by_iteration(problem: TabularProblem, formulation: Formulation | str, gamma: float | None = None, *,
