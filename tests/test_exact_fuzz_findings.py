@@ -298,11 +298,9 @@ def karp_min_mean_cycle(P, q):
     return float(np.min(np.where(np.isfinite(D[n]), np.max(ratios, axis=0), np.inf)))
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="exact.nmdp IH: relative value iteration stops at an absolute spread of 1e-12, "
-                          "below the rounding of values ~1e4: never converges, RuntimeError after 1e6 sweeps")
 def test_nmdp_average_cost_infimum_with_costs_up_to_1e4():
+    """Relative value iteration stopped at an absolute spread of 1e-12, below the rounding of
+    values ~1e4, and raised after 1e6 sweeps; Howard's policy iteration is finite."""
     from nmdp_torch.exact import nmdp
     n = 8
     P = np.eye(n) * .3 + np.roll(np.eye(n), 1, 1) * .4 + np.roll(np.eye(n), -1, 1) * .3
@@ -314,11 +312,9 @@ def test_nmdp_average_cost_infimum_with_costs_up_to_1e4():
     assert abs(out.objective - karp_min_mean_cycle(P, q)) < 1e-9 * karp_min_mean_cycle(P, q)
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="exact.nmdp IHD at γ = 1 − 1e-6: value iteration needs ~3e7 sweeps, max_iter is 1e6")
 def test_nmdp_discounted_infimum_near_gamma_one():
-    """Equal costs 1: every successor is as good, v = 1/(1 − γ) = 1e6 exactly."""
+    """Equal costs 1: every successor is as good, v = 1/(1 − γ) = 1e6 exactly (value
+    iteration needed ~3e7 sweeps and raised after 1e6)."""
     from nmdp_torch.exact import nmdp
     n = 8
     P, _ = ring(n, 0)
