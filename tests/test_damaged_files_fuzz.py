@@ -1,0 +1,71 @@
+"""Damaged and unusual user files found by fuzzing the problem loaders, checkpoints and run
+folders: each is refused in one line naming the array, key or feature (and the first bad
+index where there is one), or it works and gives the right answer."""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+
+import numpy as np
+import pytest
+
+from nmdp_torch.errors import ProblemError, UserError
+from nmdp_torch.problems import files
+from nmdp_torch.problems.lmdp_file import load_lmdp_file
+from nmdp_torch.problems.tabular import make_problem
+
+
+def _ring(n: int = 4, q: float = 1.0) -> dict[str, np.ndarray]:
+    """States 0 … n−2 stay or step right with probability ½ each; n−1 is terminal (cost 0)."""
+    import scipy.sparse as sp
+    rows, cols, vals = [], [], []
+    for i in range(n - 1):
+        rows += [i, i]; cols += [i, i + 1]; vals += [0.5, 0.5]
+    rows.append(n - 1); cols.append(n - 1); vals.append(1.0)
+    P = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+    qv = np.full(n, q); qv[-1] = 0.0
+    mu0 = np.zeros(n); mu0[0] = 1.0
+    terminal = np.zeros(n, bool); terminal[-1] = True
+    return dict(P0_indptr=P.indptr.astype(np.int64), P0_indices=P.indices.astype(np.int64), P0_data=P.data,
+                q=qv, mu0=mu0, terminal=terminal)
+
+
+def _save(tmp_path, arrays, name="p.npz"):
+    path = tmp_path / name
+    np.savez(path, **arrays)
+    return str(path)
+
+
+# ---------------------------------------------------------------------- the archive
+def test_a_member_that_is_not_a_npy_array_is_named(tmp_path):
+    # np.load returns such a member as raw bytes; it read as "q: must be a non-empty vector, got shape ()"
+    path = tmp_path / "p.npz"
+    with zipfile.ZipFile(path, "w") as z:
+        for k, v in _ring().items():
+            buf = io.BytesIO()
+            np.save(buf, v)
+            z.writestr(k + ".npy", b"garbage" if k == "q" else buf.getvalue())
+    with pytest.raises(UserError, match=r"member 'q' is not a numpy array"):
+        load_lmdp_file(str(path))
+
+
+def test_a_folder_symlink_loop_and_unreadable_file_say_what_they_are(tmp_path, monkeypatch):
+    with pytest.raises(UserError, match="is a folder"):
+        load_lmdp_file(str(tmp_path))
+    loop = tmp_path / "loop.npz"
+    os.symlink(loop, loop)
+    with pytest.raises(UserError, match="symbolic link that cannot be followed"):
+        load_lmdp_file(str(loop))
+    path = _save(tmp_path, _ring())
+
+    def no_permission(*args, **kw):      # what open() does to a user without read permission
+        raise PermissionError(13, "Permission denied")
+    monkeypatch.setattr(files, "open", no_permission, raising=False)
+    with pytest.raises(UserError, match="cannot read it .Permission denied"):   # was a traceback
+        load_lmdp_file(path)
+
+
+def test_a_path_with_spaces_loads(tmp_path):
+    assert load_lmdp_file(_save(tmp_path, _ring(), "my problem.npz")).n == 4
