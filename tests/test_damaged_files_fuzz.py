@@ -69,3 +69,59 @@ def test_a_folder_symlink_loop_and_unreadable_file_say_what_they_are(tmp_path, m
 
 def test_a_path_with_spaces_loads(tmp_path):
     assert load_lmdp_file(_save(tmp_path, _ring(), "my problem.npz")).n == 4
+
+
+# ---------------------------------------------------------------------- keys and shapes
+@pytest.mark.parametrize("key", ["P0_indptr", "P0_indices", "q", "mu0", "terminal"])
+def test_a_0d_array_is_named(tmp_path, key):
+    a = _ring()
+    a[key] = np.array(a[key][0])
+    with pytest.raises(ProblemError, match=rf"^invalid problem: {key}: must be a 1-D array, got shape \(\)"):
+        load_lmdp_file(_save(tmp_path, a))
+
+
+@pytest.mark.parametrize("key", ["P0_indptr", "P0_indices", "P0_data"])
+def test_a_2d_csr_array_is_named_by_its_shape(tmp_path, key):
+    # P0_indptr (n+1, 1) read "length 5 must be n + 1 = 5"; indices and data both (nnz, 1) reached scipy
+    a = _ring()
+    a[key] = a[key].reshape(-1, 1)
+    with pytest.raises(ProblemError, match=rf"{key}: must be a 1-D array, got shape \(\d+, 1\)"):
+        load_lmdp_file(_save(tmp_path, a))
+
+
+def test_an_unknown_or_miscased_array_is_refused_not_dropped(tmp_path):
+    a = _ring()
+    a["Features"] = np.ones((4, 2))     # was silently ignored: the run had no features
+    with pytest.raises(ProblemError, match=r"Features: unknown array .*did you mean 'features'"):
+        load_lmdp_file(_save(tmp_path, a))
+    a = _ring()
+    a["Q"] = a.pop("q")
+    with pytest.raises(ProblemError, match=r"q: missing .*the file has 'Q'"):
+        load_lmdp_file(_save(tmp_path, a))
+
+
+def test_terminal_integers_other_than_0_1_name_the_state(tmp_path):
+    a = _ring()
+    a["terminal"] = a["terminal"].astype(np.int64) * 2
+    with pytest.raises(ProblemError, match=r"terminal\[3\]: holds 2"):
+        load_lmdp_file(_save(tmp_path, a))
+
+
+def test_a_decreasing_unsigned_indptr_is_refused(tmp_path):
+    # np.diff of a uint64 array wraps around, so a decreasing one looked increasing
+    a = _ring()
+    ip = a["P0_indptr"].astype(np.uint64)
+    ip[1], ip[2] = ip[2], ip[1]
+    a["P0_indptr"] = ip
+    with pytest.raises(ProblemError, match=r"P0_indptr\[\d\]: must be non-decreasing"):
+        load_lmdp_file(_save(tmp_path, a))
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.uint8, ">i8", ">u4"])
+def test_integer_and_big_endian_csr_arrays_give_the_same_problem(tmp_path, dtype):
+    a = _ring()
+    ref = load_lmdp_file(_save(tmp_path, a, "ref.npz"))
+    a["P0_indptr"], a["P0_indices"] = a["P0_indptr"].astype(dtype), a["P0_indices"].astype(dtype)
+    a["q"], a["P0_data"] = a["q"].astype(">f8"), a["P0_data"].astype(">f8")
+    p = load_lmdp_file(_save(tmp_path, a)).validate("fe")
+    assert (p.indices == ref.indices).all() and (p.p0 == ref.p0).all() and (p.q == ref.q).all()
