@@ -125,3 +125,44 @@ def test_integer_and_big_endian_csr_arrays_give_the_same_problem(tmp_path, dtype
     a["q"], a["P0_data"] = a["q"].astype(">f8"), a["P0_data"].astype(">f8")
     p = load_lmdp_file(_save(tmp_path, a)).validate("fe")
     assert (p.indices == ref.indices).all() and (p.p0 == ref.p0).all() and (p.q == ref.q).all()
+
+
+# ---------------------------------------------------------------------- problems valid for some formulations
+def _one_loop(q0: float):
+    """State 0 stays with probability ½ or exits to the terminal state 1 (cost 0)."""
+    import scipy.sparse as sp
+    P = sp.csr_matrix(np.array([[0.5, 0.5], [0.0, 1.0]]))
+    return make_problem(P, [q0, 0.0], [1.0, 0.0], [False, True])
+
+
+def test_first_exit_whose_optimum_never_exits_is_refused_but_works_just_below():
+    # G = ½ e^{-q0} on state 0: v* is finite iff ½ e^{-q0} < 1, i.e. q0 > -log 2. A ring at q = -1 went
+    # through and the trainer reported optimum=-2.8e+40 for a value that is -inf
+    from nmdp_torch.exact.lmdp import solve
+    with pytest.raises(ProblemError, match=r"q\[0\]: first exit: .*cost rate -0.01 per step.* -inf"):
+        _one_loop(-np.log(2) - 0.01).validate("fe")
+    with pytest.raises(ProblemError, match=r"q\[0\]: first exit: .*cost rate -1e-06 per step"):
+        _one_loop(-np.log(2) - 1e-6).validate("fe")
+    q0 = -np.log(2) + 0.01
+    p = _one_loop(q0).validate("fe")
+    g = 0.5 * np.exp(-q0)
+    v = solve(p, "fe").v
+    assert float(v[0]) == pytest.approx(-np.log(g / (1 - g)), rel=1e-9)
+    _one_loop(-np.log(2) - 0.01).validate("ihd", 0.9)   # discounting keeps it finite
+
+
+def test_a_negative_cost_cycle_among_larger_components_is_found():
+    # a 3-state cycle 0 → 1 → 2 → 0 with a small exit from 2; row sums of G straddle 1 so the
+    # bounds do not settle it and the dense root does
+    import scipy.sparse as sp
+    P = np.zeros((4, 4))
+    P[0, 1] = P[1, 2] = 1.0
+    P[2, 0], P[2, 3], P[3, 3] = 0.9, 0.1, 1.0
+    q = np.array([-0.3, 0.1, 0.05, 0.0])        # G row sums on the cycle: 1.35, 0.90, 0.86
+    p = make_problem(sp.csr_matrix(P), q, [1, 0, 0, 0], [False, False, False, True])
+    root = (0.9 * np.exp(-q[:3].sum())) ** (1 / 3)
+    assert root > 1
+    with pytest.raises(ProblemError, match=r"q\[0\]: first exit"):
+        p.validate("fe")
+    q[0] = 0.2                                   # now the cycle loses: accepted
+    make_problem(sp.csr_matrix(P), q, [1, 0, 0, 0], [False, False, False, True]).validate("fe")

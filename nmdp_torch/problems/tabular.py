@@ -181,6 +181,58 @@ class TabularProblem:
         if stuck.any():
             raise ProblemError("terminal", "no terminal state is reachable from this non-terminal state "
                                "(first exit would never end)", int(np.flatnonzero(stuck)[0]))
+        if self.cost_type == "lmdp":
+            self._validate_first_exit_finite()
+
+    def _validate_first_exit_finite(self) -> None:
+        """A first-exit LMDP has a finite optimal value only if lingering among the non-terminal
+        states forever is not free (docs/MATH.md §2): z solves z_N = G z_N + b with
+        G = diag(e^{−q}) P0 on the non-terminal states N and b > 0 where an edge exits, so a
+        positive finite z exists iff the Perron root of G is below 1. Where some q < 0 and a
+        strongly connected component of N has root ≥ 1, the optimum stays there forever at a cost
+        rate −log root ≤ 0 per step, v = −∞ and every solver's answer would be meaningless. The
+        root of each component lies between its smallest and largest row sum (Collatz–Wielandt);
+        those the bounds leave open get a dense eigensolve up to 2000 states; larger ones are
+        refused only when the lower bound already settles it."""
+        q = self.q.numpy()
+        N = np.flatnonzero(~self.terminal.numpy())
+        if (q[N] >= 0).all():
+            return      # G <= P0 on N, whose root is below 1 since every state there reaches a terminal
+        P = self.scipy_P0()[N][:, N].tocsr()
+        ncomp, labels = csgraph.connected_components(P, directed=True, connection="strong")
+        C = P.tocoo()
+        inside = labels[C.row] == labels[C.col]
+        with np.errstate(divide="ignore"):
+            log_r = -q[N] + np.log(np.bincount(C.row[inside], C.data[inside], N.size))
+        lo = np.full(ncomp, np.inf)
+        hi = np.full(ncomp, -np.inf)
+        np.minimum.at(lo, labels, log_r)
+        np.maximum.at(hi, labels, log_r)
+        q_min = np.full(ncomp, np.inf)
+        np.minimum.at(q_min, labels, q[N])
+        # a component without a negative cost has root below 1 (as above); a dense root is trusted
+        # to ~1e-9 (the zero-cost ring of tests/test_exact_fuzz_findings.py has root 1 - 7e-13)
+        for c in np.flatnonzero((hi >= 0) & (q_min < 0)):
+            idx = np.flatnonzero(labels == c)
+            if lo[c] >= 0:
+                root = float(lo[c])   # at least its smallest row sum
+            elif idx.size <= 2000:
+                e = inside & (labels[C.row] == c)
+                local = -np.ones(N.size, dtype=np.int64)
+                local[idx] = np.arange(idx.size)
+                shift = float(q[N][idx].min())
+                G = np.zeros((idx.size, idx.size))
+                np.add.at(G, (local[C.row[e]], local[C.col[e]]), C.data[e] * np.exp(shift - q[N][C.row[e]]))
+                rho = float(np.max(np.abs(np.linalg.eigvals(G))))
+                root = math.log(rho) - shift if rho > 0 else -math.inf
+            else:
+                continue              # only bounds are known and they do not settle it: the solver decides
+            if root >= (0.0 if lo[c] >= 0 else 1e-9):
+                raise ProblemError("q", f"first exit: the non-terminal states of this state's component can stay "
+                                   f"among themselves forever at cost rate {-root:.6g} per step (q plus the KL "
+                                   "of staying), which is not positive, so never exiting is best and the optimal "
+                                   "value is -inf; make q larger there, or use formulation=ihd",
+                                   int(N[idx[0]]))
 
     def _validate_unichain(self) -> None:
         ncomp, labels = csgraph.connected_components(self.scipy_P0(), directed=True, connection="strong")
