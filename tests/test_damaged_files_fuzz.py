@@ -166,3 +166,21 @@ def test_a_negative_cost_cycle_among_larger_components_is_found():
         p.validate("fe")
     q[0] = 0.2                                   # now the cycle loses: accepted
     make_problem(sp.csr_matrix(P), q, [1, 0, 0, 0], [False, False, False, True]).validate("fe")
+
+
+def test_degenerate_sizes_say_why_for_each_formulation():
+    import scipy.sparse as sp
+    one = lambda terminal: make_problem(sp.csr_matrix(np.ones((1, 1))), [2.0], [1.0], [terminal])
+    # n = 1 terminal: FE and IH were tracebacks in the exact solvers; IHD works (v = q / (1 - γ))
+    with pytest.raises(ProblemError, match=r"terminal: every state is terminal"):
+        one(True).validate("fe")
+    with pytest.raises(ProblemError, match=r"average-cost formulation needs at least 2 states"):
+        one(False).validate("ih")
+    from nmdp_torch.exact.lmdp import solve
+    assert float(solve(one(False).validate("ihd", 0.9), "ihd", 0.9).v[0]) == pytest.approx(20.0, rel=1e-12)
+    # all of μ0 on a terminal: the FE trainer's first step was a non-finite KL
+    p = _one_loop(1.0)
+    p.mu0 = p.mu0.flip(0)
+    with pytest.raises(ProblemError, match=r"mu0: puts all its mass on terminal states"):
+        p.validate("fe")
+    p.validate("ihd", 0.9)

@@ -167,6 +167,9 @@ class TabularProblem:
             if form.first_exit:
                 self._validate_first_exit()
             if form.average_cost:
+                if n < 2:
+                    raise ProblemError("q", "the average-cost formulation needs at least 2 states (with one "
+                                       "there is no choice: the average cost is q); use formulation=ihd")
                 self._validate_unichain()
         if self.cost_type not in ("lmdp", "nmdp"):
             raise ProblemError("cost_type", f"must be 'lmdp' or 'nmdp', got {self.cost_type!r}")
@@ -175,6 +178,12 @@ class TabularProblem:
     def _validate_first_exit(self) -> None:
         if not bool(self.terminal.any()):
             raise ProblemError("terminal", "first exit needs at least one terminal state")
+        if bool(self.terminal.all()):
+            raise ProblemError("terminal", "every state is terminal: first exit needs a non-terminal state "
+                               "(there is nothing to decide)")
+        if float(self.mu0[~self.terminal].sum()) <= 0.0:
+            raise ProblemError("mu0", "puts all its mass on terminal states: every first-exit run ends before "
+                               "its first step (J = mu0 . q), so there is nothing to learn")
         # Backward reachability from the terminal set over P0's graph.
         reach = reachable_to(self.scipy_P0(), self.terminal.numpy())
         stuck = ~reach & ~self.terminal.numpy()
