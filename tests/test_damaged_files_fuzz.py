@@ -184,3 +184,41 @@ def test_degenerate_sizes_say_why_for_each_formulation():
     with pytest.raises(ProblemError, match=r"mu0: puts all its mass on terminal states"):
         p.validate("fe")
     p.validate("ihd", 0.9)
+
+
+# ---------------------------------------------------------------------- LDS files
+def _lds(**changes):
+    a = dict(A=np.array([[1.0, 0.1], [0.0, 1.0]]), B=np.array([[0.0], [0.1]]), Sigma=np.array([[1.0]]),
+             m0=np.array([1.0, 0.0]), S0=0.01 * np.eye(2), T=np.array(5), Q=np.eye(2), R=np.array([[0.1]]),
+             QT=np.eye(2))
+    a.update(changes)
+    return a
+
+
+@pytest.mark.parametrize("changes, message", [
+    # a LAPACK 'illegal value' RuntimeError traceback in the Riccati solve
+    (dict(A=1e200 * np.eye(2)), r"^invalid problem: A: the passive system .* exceeds 1e\+100 .* by step 1 of 5"),
+    (dict(A=10 * np.eye(2), T=np.array(300)), r"^invalid problem: A: .* by step 50 of 300 .*spectral radius of A 10"),
+    # 'non-finite grad_norm' at iteration 1, which named no array
+    (dict(Q=1e300 * np.eye(2)), r"^invalid problem: Q: the passive system"),
+    (dict(m0=np.array([1e200, 0.0])), r"^invalid problem: m0: the passive system"),
+    (dict(Sigma=np.array([[1e300]])), r"^invalid problem: B: the actuator noise's covariance B Sigma"),
+    # an IndexError traceback
+    (dict(B=np.zeros((2, 0)), Sigma=np.zeros((0, 0)), R=np.zeros((0, 0))), r"^invalid problem: B: needs at least one input column"),
+    (dict(A=np.array([[1.0, np.inf], [0.0, 1.0]])), r"^invalid problem: A\[0, 1\]: non-finite entry"),
+    (dict(T=np.array(1e300)), r"^invalid problem: horizon: 1e\+300 steps need"),
+])
+def test_lds_files_beyond_float64_or_without_inputs_are_named(tmp_path, changes, message):
+    from nmdp_torch.problems.lds import load_lds_file
+    with pytest.raises(ProblemError, match=message):
+        load_lds_file(_save(tmp_path, _lds(**changes)))
+
+
+def test_an_unstable_lds_within_float64_is_still_accepted_and_solved(tmp_path):
+    # spectral radius 10 over 20 steps: a passive second moment of 1e40, well inside the limit
+    from nmdp_torch.exact.lds import riccati, riccati_residual
+    from nmdp_torch.problems.lds import load_lds_file
+    p = load_lds_file(_save(tmp_path, _lds(A=10 * np.eye(2), B=np.eye(2), Sigma=np.eye(2), R=np.eye(2), T=np.array(20))))
+    sol = riccati(p)
+    assert np.isfinite(sol.cost) and sol.cost > 0
+    assert riccati_residual(p, sol) < 1e-8

@@ -18,6 +18,7 @@ and the sampler the Monte Carlo checks and the sampled trainer use.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -30,6 +31,7 @@ from .files import is_real_dtype, read_npz
 DTYPE = torch.float64
 SYM_TOL = 1e-10      # relative asymmetry tolerated in covariances and cost matrices
 PSD_TOL = 1e-10      # relative negative eigenvalue tolerated
+PASSIVE_LIMIT = 1e100  # largest passive second moment or cost a file may reach (_check_passive_finite)
 
 
 @dataclass(eq=False)
@@ -329,6 +331,9 @@ def load_lds_file(path: str) -> LDSProblem:
     T = int(T_arr.reshape(()))
     A, B, Sigma, m0, S0 = real("A", 2), real("B", 2), real("Sigma", 2), real("m0", 1), real("S0", 2)
     n = A.shape[0]
+    if n < 1 or B.ndim == 2 and B.shape[1] < 1:
+        which, what = ("A", "the system needs at least one state") if n < 1 else ("B", "needs at least one input column")
+        raise ProblemError(which, f"{what}, got shape {tuple((A if n < 1 else B).shape)}")
     _check_fits_in_memory(T, n, B.shape[1] if B.ndim == 2 else 1)
     _shape("A", A, (n, n))
     _shape("B", B, (n, None))
@@ -352,8 +357,46 @@ def load_lds_file(path: str) -> LDSProblem:
         terms = [StateTerm(times=tuple(range(T)), P=Q, label="Q"),
                  StateTerm(times=(T,), P=QT, label="QT")]
     name = os.path.splitext(base)[0]
-    return LDSProblem(A=A, B=B, Sigma=Sigma, m0=m0, S0=S0, horizon=T, terms=terms, R=R,
-                      mask=mask, name=name).validate()
+    problem = LDSProblem(A=A, B=B, Sigma=Sigma, m0=m0, S0=S0, horizon=T, terms=terms, R=R,
+                         mask=mask, name=name).validate()
+    _check_passive_finite(problem)
+    return problem
+
+
+def _check_passive_finite(problem: LDSProblem) -> None:
+    """Refuse a system whose passive run (K = 0, where training starts) is beyond float64's reach:
+    the mean m_{t+1} = A m_t and covariance S_{t+1} = A S_t Aᵀ + B Σ Bᵀ (docs/MATH.md §8) and each
+    step's expected quadratic cost mᵀQm + tr(Q S) must stay below PASSIVE_LIMIT = 1e100, which
+    leaves float64 room for the gradients and the products of them the solvers form (a cost of
+    1e300 is finite but its gradient was not: 'non-finite grad_norm' at iteration 1; A = 1e200 I
+    was a LAPACK 'illegal value' traceback). The covariance costs n³ a step, so it is propagated
+    only up to 10⁹ multiply-adds; the mean always."""
+    A, T, n = problem.A, problem.horizon, problem.n
+    quad = [(term, term.P) for term in problem.terms if term.P is not None]
+    full = T * n ** 3 <= 10 ** 9
+    fits = lambda x: bool(torch.isfinite(x).all()) and float(x.abs().max()) <= PASSIVE_LIMIT
+    m, S = problem.m0.clone(), problem.S0.clone()
+    noise = problem.B @ problem.Sigma @ problem.B.T if full else None
+    if noise is not None and not fits(noise):
+        raise ProblemError("B", f"the actuator noise's covariance B Sigma Bᵀ exceeds {PASSIVE_LIMIT:g} "
+                                f"(largest |B| {float(problem.B.abs().max()):.3g}, |Sigma| "
+                                f"{float(problem.Sigma.abs().max()):.3g}); rescale the system")
+    for t in range(T + 1):
+        culprit = None if fits(m * m) and (not full or fits(S)) else "A" if t else "m0"
+        if full and culprit is None:
+            culprit = next((("A" if t else term.label) for term, P in quad
+                            if t in term.times and not fits(m @ P @ m + (P * S).sum())), None)
+        if culprit:
+            rho = float(torch.linalg.eigvals(A).abs().max())
+            raise ProblemError(culprit, f"the passive system (K = 0, where training starts) exceeds "
+                               f"{PASSIVE_LIMIT:g} in its state's second moment or its cost by step {t} of {T} "
+                               f"(spectral radius of A {rho:.3g}, largest |m0| {float(problem.m0.abs().max()):.3g}, "
+                               f"|Q| {max((float(P.abs().max()) for _, P in quad), default=0):.3g}); float64 has no "
+                               f"room for its gradients: rescale the system or shorten T")
+        if t < T:
+            m = A @ m
+            if full:
+                S = A @ S @ A.T + noise
 
 
 def _check_fits_in_memory(T: int, n: int, p: int) -> None:
@@ -368,7 +411,7 @@ def _check_fits_in_memory(T: int, n: int, p: int) -> None:
     except (ValueError, OSError, AttributeError):    # not on Linux: no bound to compare with
         return
     if need > total:
-        raise ProblemError("horizon", f"{T} steps need at least {need / 2**30:.3g} GiB for their per-step gains "
+        raise ProblemError("horizon", f"{T if T < 10**12 else format(T, '.3g')} steps need at least {need / 2**30:.3g} GiB for their per-step gains "
                                 f"({n} states, {p} inputs); this machine has {total / 2**30:.3g} GiB")
 
 
@@ -400,9 +443,10 @@ def _shape(name: str, arr: torch.Tensor, shape: tuple[int | None, ...]) -> None:
 
 
 def _finite(name: str, arr: torch.Tensor) -> None:
-    bad = ~torch.isfinite(arr.reshape(-1))
-    if bad.any():
-        raise ProblemError(name, "non-finite entry", int(torch.nonzero(bad)[0]))
+    bad = ~torch.isfinite(arr)
+    if bad.any():   # the first one, as its (row, column) in a matrix
+        where = [int(i) for i in torch.nonzero(bad)[0]]
+        raise ProblemError(name, "non-finite entry", where[0] if len(where) == 1 else ", ".join(map(str, where)))
 
 
 def _symmetric(name: str, M: torch.Tensor) -> None:
