@@ -207,6 +207,8 @@ def _lds(**changes):
     (dict(B=np.zeros((2, 0)), Sigma=np.zeros((0, 0)), R=np.zeros((0, 0))), r"^invalid problem: B: needs at least one input column"),
     (dict(A=np.array([[1.0, np.inf], [0.0, 1.0]])), r"^invalid problem: A\[0, 1\]: non-finite entry"),
     (dict(T=np.array(1e300)), r"^invalid problem: horizon: 1e\+300 steps need"),
+    # L-BFGS's RuntimeError on an empty gradient
+    (dict(mask=np.zeros((1, 2), bool)), r"^invalid problem: mask: has no free entry"),
 ])
 def test_lds_files_beyond_float64_or_without_inputs_are_named(tmp_path, changes, message):
     from nmdp_torch.problems.lds import load_lds_file

@@ -133,6 +133,9 @@ class LDSProblem:
             _shape("mask", self.mask, (p, n))
             if self.mask.dtype != torch.bool:
                 raise ProblemError("mask", f"must be boolean, got {self.mask.dtype}")
+            if not bool(self.mask.any()):    # no gain to learn (L-BFGS failed on its empty gradient)
+                raise ProblemError("mask", "has no free entry: every gain is fixed at 0, so there is nothing "
+                                           "to learn (set at least one entry to 1)")
         for term in self.terms:
             label = term.label
             bad_t = [t for t in term.times if not 0 <= t <= T]
