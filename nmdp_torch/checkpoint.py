@@ -75,6 +75,10 @@ def checkpoint_path(path: str) -> str:
     path = os.path.expanduser(str(path))
     if os.path.isdir(path):
         inner = os.path.join(path, "checkpoint.pt")
+        if os.path.islink(inner) and not os.path.exists(inner):
+            raise UserError(f"{inner}: a symbolic link that cannot be followed (dangling or a loop)")
+        if os.path.isdir(inner):
+            raise UserError(f"{inner}: is a folder, not a checkpoint file")
         if not os.path.isfile(inner):
             raise UserError(f"{path} is a folder without a checkpoint.pt: give a checkpoint file or a run folder "
                             f"that has one")
@@ -85,10 +89,15 @@ def checkpoint_path(path: str) -> str:
 def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     path = checkpoint_path(path)
     if not os.path.isfile(path):
+        if os.path.islink(path) and not os.path.exists(path):
+            raise UserError(f"{path}: a symbolic link that cannot be followed (dangling or a loop)")
         raise UserError(f"checkpoint not found: {path}")
     foreign = f"{path}: not a checkpoint written by this program"
-    with open(path, "rb") as f:
-        head = f.read(4)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:      # no read permission, an I/O error
+        raise UserError(f"{path}: cannot read the checkpoint ({e.strerror or type(e).__name__})") from None
     if not head:
         raise UserError(f"{path}: empty file, not a checkpoint")
     if head != b"PK\x03\x04":     # torch.save writes a zip archive
@@ -103,6 +112,9 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict
     except Exception as e:            # a CRC error, a missing record: the archive is damaged
         first = (str(e).strip().splitlines() or [""])[0]
         raise UserError(f"{path}: damaged checkpoint ({type(e).__name__}: {first})") from None
+    if isinstance(ckpt, dict) and isinstance(ckpt.get("format"), int) and ckpt["format"] != FORMAT and "config" in ckpt:
+        raise UserError(f"{path}: a checkpoint of format {ckpt['format']} (another version of this program); "
+                        f"this version reads format {FORMAT}")
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT or "config" not in ckpt:
         raise UserError(f"{foreign} (a PyTorch file without an nmdp_torch checkpoint's format {FORMAT})")
     problem = _damage(ckpt)
@@ -129,6 +141,9 @@ def _damage(ckpt: dict[str, Any]) -> str | None:
         return "'overrides' holds something other than strings"
     if ckpt["torch_rng"].dtype != torch.uint8:
         return f"'torch_rng' has dtype {ckpt['torch_rng'].dtype}"
+    want = torch.get_rng_state().shape      # torch.set_rng_state refuses any other size
+    if ckpt["torch_rng"].shape != want:
+        return f"'torch_rng' has shape {tuple(ckpt['torch_rng'].shape)}, a torch RNG state {tuple(want)}"
     try:
         cfg = OmegaConf.create(ckpt["config"])
     except Exception as e:

@@ -224,3 +224,67 @@ def test_an_unstable_lds_within_float64_is_still_accepted_and_solved(tmp_path):
     sol = riccati(p)
     assert np.isfinite(sol.cost) and sol.cost > 0
     assert riccati_residual(p, sol) < 1e-8
+
+
+# ---------------------------------------------------------------------- checkpoints and run folders
+@pytest.fixture(scope="module")
+def run_folder(tmp_path_factory):
+    from conftest import run_cli
+    d = tmp_path_factory.mktemp("run")
+    r = run_cli("train.py", "algo.iterations=2", "problem.height=4", "problem.width=4", "progress=false",
+                "hydra.run.dir=a", cwd=str(d))
+    assert r.returncode == 0, r.stderr
+    return d / "a"
+
+
+def _one_line(r, status=2):
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip() and not ln.startswith("run dir")]
+    assert r.returncode == status, r.stderr
+    assert "Traceback" not in r.stderr and len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    return lines[0]
+
+
+def _edited(run_folder, tmp_path, edit):
+    import torch
+    ckpt = torch.load(run_folder / "checkpoint.pt", weights_only=True)
+    edit(ckpt)
+    path = tmp_path / "checkpoint.pt"
+    torch.save(ckpt, path)
+    return path
+
+
+def _trainer(run_folder):
+    import torch
+    from omegaconf import OmegaConf
+
+    from nmdp_torch.trainers import build_trainer
+    ckpt = torch.load(run_folder / "checkpoint.pt", weights_only=True)
+    return build_trainer(OmegaConf.create(ckpt["config"]), str(run_folder.parent / "scratch"))
+
+
+@pytest.mark.parametrize("edit, message", [
+    # torch.set_rng_state's RuntimeError traceback
+    (lambda c: c.update(torch_rng=c["torch_rng"][:10]), r"'torch_rng' has shape \(10,\), a torch RNG state"),
+    (lambda c: c.update(format=2), r"a checkpoint of format 2 \(another version of this program\)"),
+])
+def test_checkpoint_records_that_cannot_be_used_are_named(run_folder, tmp_path, edit, message):
+    from nmdp_torch.checkpoint import load_checkpoint
+    with pytest.raises(UserError, match=message):
+        load_checkpoint(str(_edited(run_folder, tmp_path, edit)))
+
+
+def test_an_unreadable_or_unfollowable_checkpoint_is_one_line(run_folder, tmp_path, monkeypatch):
+    from nmdp_torch import checkpoint
+    (tmp_path / "loop").mkdir()
+    os.symlink("checkpoint.pt", tmp_path / "loop" / "checkpoint.pt")
+    with pytest.raises(UserError, match="symbolic link that cannot be followed"):
+        checkpoint.load_checkpoint(str(tmp_path / "loop"))
+    (tmp_path / "dir" / "checkpoint.pt").mkdir(parents=True)
+    with pytest.raises(UserError, match="checkpoint.pt: is a folder"):
+        checkpoint.load_checkpoint(str(tmp_path / "dir"))
+
+    def no_permission(*args, **kw):
+        raise PermissionError(13, "Permission denied")
+    monkeypatch.setattr(checkpoint, "open", no_permission, raising=False)
+    with pytest.raises(UserError, match=r"cannot read the checkpoint \(Permission denied\)"):   # a traceback
+        checkpoint.load_checkpoint(str(run_folder))
