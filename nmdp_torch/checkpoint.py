@@ -123,6 +123,64 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict
     return ckpt
 
 
+def saved_config(ckpt: dict[str, Any], path: str = "checkpoint"):
+    """The checkpoint's config typed by this version's schemas (as Hydra types a composed one),
+    so that a value an edit or another version left of the wrong type or out of range is one
+    line here, not a traceback from deep inside the build (``height: -3`` reached numpy)."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from . import config as schemas
+    from .config.validate import validate
+    saved = OmegaConf.create(ckpt["config"])
+    typed = OmegaConf.structured(schemas.TrainConfig)
+    try:
+        for group, module in schemas.GROUPS.items():
+            name = str(saved[group].name)
+            if name not in module.SCHEMAS:
+                raise UserError(f"{path}: damaged checkpoint (its config names {group}={name}, which this version "
+                                f"does not have: {', '.join(module.SCHEMAS)})")
+            typed[group] = OmegaConf.structured(module.SCHEMAS[name])
+        typed = OmegaConf.merge(typed, saved)
+    except OmegaConfBaseException as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0].strip()
+        raise UserError(f"{path}: damaged checkpoint (its config does not fit this version's schema: {first})") from None
+    try:
+        validate(typed)
+    except UserError as e:
+        raise UserError(f"{path}: damaged checkpoint (its config: {e})") from None
+    return typed
+
+
+def state_misfit(fresh: Any, saved: Any, where: str = "state") -> str | None:
+    """Where a checkpoint's state differs from the state a freshly built trainer writes, in
+    words, or None: a tensor of another dtype (loading would cast it: a bool tilt read as 0/1,
+    float16 rounded), a tensor that is not one, and in a module's state (a mapping of tensors)
+    or the state's top level an entry missing or one the trainer never writes. Shapes are left
+    to ``load_state_dict``, which names them; lists and numbers to the trainer."""
+    if isinstance(fresh, torch.Tensor):
+        if not isinstance(saved, torch.Tensor):
+            return f"{where} is a {type(saved).__name__}, not a tensor"
+        if saved.dtype != fresh.dtype:
+            return f"{where} has dtype {saved.dtype}, where the trainer's is {fresh.dtype}"
+        return None
+    if not isinstance(fresh, dict):
+        return None
+    if not isinstance(saved, dict):
+        return f"{where} is a {type(saved).__name__}, not a mapping"
+    strict = where == "state" or (bool(fresh) and all(isinstance(v, torch.Tensor) for v in fresh.values()))
+    for key, value in fresh.items():
+        if key not in saved:
+            if strict:
+                return f"{where}/{key} is missing"
+            continue
+        found = state_misfit(value, saved[key], f"{where}/{key}")
+        if found:
+            return found
+    extra = [k for k in saved if k not in fresh] if strict else []
+    return f"{where}/{extra[0]} is not an entry this trainer writes" if extra else None
+
+
 def _damage(ckpt: dict[str, Any]) -> str | None:
     """What is wrong with a loaded checkpoint's contents, in words, or None. A trainer only
     ever writes non-negative counters, its resolved config with every group named, and a state

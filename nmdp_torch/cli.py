@@ -13,7 +13,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from . import config, distributed
-from .checkpoint import checkpoint_path, load_checkpoint, write_json
+from .checkpoint import checkpoint_path, load_checkpoint, saved_config, state_misfit, write_json
 from .config.validate import GROUPS, validate
 from .errors import NonFiniteError, StateMismatchError, UserError
 from .exact.evaluation import NumericalError
@@ -179,6 +179,23 @@ def resume_argv(argv: list[str]) -> list[str]:
     return [argv[0], *saved, *argv[1:]]
 
 
+def _check_state_fits(trainer, ckpt: dict, path: str) -> None:
+    """Refuse a checkpoint state that ``load_state_dict`` would take but cast or drop (see
+    :func:`~nmdp_torch.checkpoint.state_misfit`), naming the entry."""
+    found = state_misfit(trainer.state_dict(), ckpt["state"])
+    if found:
+        raise UserError(f"{path}: damaged checkpoint ({found}; it was edited or written by another trainer or "
+                        f"version)")
+
+
+def _check_restored_finite(trainer, path: str) -> None:
+    """A trainer stops before it saves a non-finite parameter, so one read back is damage (an inf
+    tilt evaluated as 'the policy never exits')."""
+    bad = [name for name, p in trainer.named_parameters() if not bool(torch.isfinite(p).all())]
+    if bad:
+        raise UserError(f"{path}: damaged checkpoint (non-finite values in {bad[0]}; a trainer never saves them)")
+
+
 def _check_same_groups(cfg: DictConfig, saved: DictConfig) -> None:
     changed = [f"{g}={cfg[g].name} (checkpoint: {g}={saved[g].name})" for g in GROUPS
                if str(config.value(cfg[g].name)) != str(config.value(saved[g].name))]
@@ -246,6 +263,7 @@ def run_train(cfg: DictConfig) -> dict:
         trainer.overrides = overrides
         if ckpt is not None:
             trainer.check_resumable(ckpt)
+            _check_state_fits(trainer, ckpt, resume)
             try:
                 trainer.restore(ckpt)
             except StateMismatchError as e:
@@ -258,6 +276,7 @@ def run_train(cfg: DictConfig) -> dict:
                                 f"trainer these settings build ({e.detail}); a resumed run keeps the settings its "
                                 f"state was built with (the model, the policy's size): drop the ones that "
                                 f"change it") from None
+            _check_restored_finite(trainer, resume)
             trainer.resumed_from = resume
         if distributed.is_main():
             say(f"run dir: {run_dir}")
@@ -275,13 +294,15 @@ def run_evaluate(cfg: DictConfig) -> dict:
         validate(cfg)
         path = checkpoint_path(cfg.checkpoint)      # a run folder: its checkpoint.pt
         ckpt = load_checkpoint(path)
-        train_cfg = OmegaConf.create(ckpt["config"])
+        train_cfg = saved_config(ckpt, checkpoint_path(path))    # typed and range-checked, as train.py's
         train_cfg.device = cfg.device              # evaluate.py's device, checked by the trainer
         torch.set_num_threads(max(1, int(cfg.num_threads)))
         seed_everything(int(cfg.seed))
         out_dir = _run_dir()
         trainer = build_trainer(train_cfg, out_dir)
+        _check_state_fits(trainer, ckpt, checkpoint_path(path))
         trainer.restore(ckpt)
+        _check_restored_finite(trainer, checkpoint_path(path))
         metrics = trainer.evaluate(cfg, out_dir)
         metrics = {"checkpoint": os.path.abspath(path), "iteration": trainer.iteration, **metrics}
         path = os.path.join(out_dir, "metrics.json")

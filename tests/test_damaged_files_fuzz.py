@@ -263,6 +263,35 @@ def _trainer(run_folder):
 
 
 @pytest.mark.parametrize("edit, message", [
+    # load_state_dict casts: a bool tilt read as 0/1 evaluated to J = 30.9 (the run's J: 7.2)
+    (lambda c: c["state"]["policy"].update({"tilt.f": c["state"]["policy"]["tilt.f"] > 0}),
+     r"state/policy/tilt.f has dtype torch.bool, where the trainer's is torch.float64"),
+    (lambda c: c["state"]["policy"].update({"tilt.f": c["state"]["policy"]["tilt.f"].half()}),
+     r"state/policy/tilt.f has dtype torch.float16"),
+    # silently ignored
+    (lambda c: c["state"].update(bogus={"a": 1}), r"state/bogus is not an entry this trainer writes"),
+    # 'Error(s) in loading state_dict for TiltedPolicy:', which named nothing
+    (lambda c: c["state"]["policy"].pop("tilt.f"), r"state/policy/tilt.f is missing"),
+    (lambda c: c["state"]["policy"].update({"tilt.f": 1.0}), r"state/policy/tilt.f is a float, not a tensor"),
+])
+def test_a_state_entry_that_loading_would_cast_or_drop_is_named(run_folder, tmp_path, edit, message):
+    import torch
+
+    from nmdp_torch.cli import _check_state_fits
+    path = _edited(run_folder, tmp_path, edit)
+    with pytest.raises(UserError, match=message):
+        _check_state_fits(_trainer(run_folder), torch.load(path, weights_only=True), str(path))
+
+
+def test_the_written_state_fits_its_trainer(run_folder):
+    import torch
+
+    from nmdp_torch.checkpoint import state_misfit
+    assert state_misfit(_trainer(run_folder).state_dict(),
+                        torch.load(run_folder / "checkpoint.pt", weights_only=True)["state"]) is None
+
+
+@pytest.mark.parametrize("edit, message", [
     # torch.set_rng_state's RuntimeError traceback
     (lambda c: c.update(torch_rng=c["torch_rng"][:10]), r"'torch_rng' has shape \(10,\), a torch RNG state"),
     (lambda c: c.update(format=2), r"a checkpoint of format 2 \(another version of this program\)"),
@@ -288,3 +317,23 @@ def test_an_unreadable_or_unfollowable_checkpoint_is_one_line(run_folder, tmp_pa
     monkeypatch.setattr(checkpoint, "open", no_permission, raising=False)
     with pytest.raises(UserError, match=r"cannot read the checkpoint \(Permission denied\)"):   # a traceback
         checkpoint.load_checkpoint(str(run_folder))
+
+
+def test_evaluate_and_resume_refuse_damaged_state_and_config_in_one_line(run_folder, tmp_path):
+    from conftest import run_cli
+    inf = _edited(run_folder, tmp_path, lambda c: c["state"]["policy"].update(
+        {"tilt.f": torch_full_like(c["state"]["policy"]["tilt.f"], float("inf"))}))
+    # evaluated as 'the policy never exits from state 0' (exit 1); resumed likewise
+    for script, arg in (("evaluate.py", f"checkpoint={inf}"), ("train.py", f"resume={inf}")):
+        line = _one_line(run_cli(script, arg, "algo.iterations=3" if script == "train.py" else "num_rollouts=10",
+                                 "hydra.run.dir=out", cwd=str(tmp_path)))
+        assert "non-finite values in policy.tilt.f" in line
+    # a saved config out of range: an evaluate.py traceback from numpy ('negative dimensions')
+    bad = _edited(run_folder, tmp_path, lambda c: c.update(config=c["config"].replace("height: 4", "height: -3")))
+    line = _one_line(run_cli("evaluate.py", f"checkpoint={bad}", "hydra.run.dir=out2", cwd=str(tmp_path)))
+    assert "its config: problem.height=-3: must be >= 1" in line
+
+
+def torch_full_like(t, value):
+    import torch
+    return torch.full_like(t, value)
