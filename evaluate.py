@@ -24,7 +24,8 @@ def main(cfg):
 if __name__ == "__main__":
     import sys
 
-    from nmdp_torch.cli import check_composes
+    from nmdp_torch.cli import check_composes, check_writable
 
     check_composes(sys.argv, "evaluate")   # a config Hydra cannot compose: one line, exit status 2
+    check_writable(sys.argv, "evaluate")   # a run folder that cannot be written: likewise
     main()

@@ -27,10 +27,11 @@ def main(cfg):
 if __name__ == "__main__":
     import sys
 
-    from nmdp_torch.cli import check_composes, resume_argv
+    from nmdp_torch.cli import check_composes, check_writable, resume_argv
 
     sys.argv = resume_argv(sys.argv)   # resume=CKPT: compose the checkpoint's run, not the default
     check_composes(sys.argv, "train")  # a config Hydra cannot compose: one line, exit status 2
+    check_writable(sys.argv, "train")  # a run folder that cannot be written: likewise, before any work
     main()
     from nmdp_torch import distributed
 

@@ -108,6 +108,54 @@ def check_composes(argv: list[str], config_name: str) -> None:
         GlobalHydra.instance().clear()
 
 
+def check_writable(argv: list[str], config_name: str) -> None:
+    """Refuse, before Hydra makes the run folder and before any work, a run folder that cannot be
+    written (a read-only file system, a folder without write permission): Hydra's own attempt
+    is an OSError traceback (or 'Unable to configure handler' for a read-only folder that
+    exists), and a run that got past it would train and then lose its checkpoint."""
+    if any(a in ("-h", "--help", "--hydra-help") or a.startswith("--cfg") for a in argv[1:]):
+        return
+    sweep = any(a in ("-m", "--multirun") for a in argv[1:])
+    key = "hydra.sweep.dir" if sweep else "hydra.run.dir"
+    given = [a.split("=", 1)[1] for a in argv[1:] if a.startswith(key + "=")]
+    if given:
+        target = given[-1]
+    else:
+        from omegaconf import OmegaConf
+        yaml = os.path.join(os.path.dirname(os.path.abspath(argv[0])), "conf", f"{config_name}.yaml")
+        try:      # unresolved: ${now:...} has no resolver outside Hydra
+            node = OmegaConf.to_container(OmegaConf.load(yaml), resolve=False)
+            for part in key.split("."):
+                node = node.get(part, {}) if isinstance(node, dict) else {}
+        except Exception:        # no conf to read: Hydra will say what is wrong
+            return
+        target = node if isinstance(node, str) and node else "outputs"
+    # the part Hydra's interpolations (${now:...}, ${problem.name}) leave fixed, and of that the
+    # deepest folder that exists: what Hydra writes into or creates its folders in
+    fixed = os.path.expanduser(target.split("${", 1)[0].strip("'\"")) or "."
+    folder = os.path.abspath(fixed)
+    while not os.path.isdir(folder):
+        if os.path.lexists(folder):
+            print(f"error: {key}={target}: {folder} exists and is not a folder", file=sys.stderr)
+            sys.exit(2)
+        folder = os.path.dirname(folder)
+    writable = os.access(folder, os.W_OK | os.X_OK)
+    if writable and os.path.isfile(os.path.join(folder, "train.log")):
+        writable = os.access(os.path.join(folder, "train.log"), os.W_OK)
+    if not writable:
+        why = "a read-only file system" if _read_only_fs(folder) else "no write permission"
+        print(f"error: cannot write the run folder: {folder} ({why}); give a writable one with "
+              f"{key}=...", file=sys.stderr)
+        sys.exit(2)
+
+
+def _read_only_fs(folder: str) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except (OSError, AttributeError):
+        return False
+
+
 def _one_line_composition_error(e: BaseException, overrides: list[str], conf: str) -> str:
     import re
     lines = []

@@ -337,3 +337,25 @@ def test_evaluate_and_resume_refuse_damaged_state_and_config_in_one_line(run_fol
 def torch_full_like(t, value):
     import torch
     return torch.full_like(t, value)
+
+
+def test_a_run_folder_that_cannot_be_written_is_refused_before_hydra_makes_it(tmp_path, monkeypatch, capsys):
+    # Hydra's own attempt was an OSError traceback ('Unable to configure handler' for an existing
+    # read-only folder); checked for real on a read-only bind mount by the fuzz driver
+    from nmdp_torch import cli
+    ro = tmp_path / "ro"
+    (ro / "run").mkdir(parents=True)
+    real = os.access
+    monkeypatch.setattr(cli.os, "access", lambda p, mode: False if str(p).startswith(str(ro)) else real(p, mode))
+    train = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "train.py")
+    for target in (ro / "run", ro / "new" / "deeper"):
+        with pytest.raises(SystemExit) as e:
+            cli.check_writable([train, f"hydra.run.dir={target}"], "train")
+        assert e.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: cannot write the run folder: ") and len(err.splitlines()) == 1
+    monkeypatch.chdir(ro)      # the default outputs/train/${...}/${now:...} under a read-only cwd
+    with pytest.raises(SystemExit):
+        cli.check_writable([train, "algo.iterations=2"], "train")
+    monkeypatch.chdir(tmp_path)
+    cli.check_writable([train, "algo.iterations=2"], "train")       # writable: nothing said
