@@ -66,7 +66,33 @@ def to_host(obj: Any) -> Any:
 
 def save_checkpoint(path: str, payload: dict[str, Any]) -> None:
     payload = to_host({"format": FORMAT, **payload})
-    atomic_write(path, lambda f: torch.save(payload, f))
+    _writing(path, lambda: atomic_write(path, lambda f: torch.save(payload, f)))
+
+
+def _writing(path: str, write) -> None:
+    """Run ``write``; a write the disk refuses (full, read-only, gone) becomes one line that says
+    the file at ``path`` before it is intact (the write went to a temporary file)."""
+    try:
+        write()
+    except OSError as e:
+        raise UserError(f"cannot write {path}: {e.strerror or type(e).__name__}{_kept(path)}") from None
+    except RuntimeError as e:     # torch's stream writer reports a short write as its own RuntimeError
+        text = str(e)
+        if not any(m in text for m in ("unexpected pos", "failed writing", "file write failed")):
+            raise
+        raise UserError(f"cannot write {path}: the write was cut short{_space(path)}{_kept(path)}") from None
+
+
+def _kept(path: str) -> str:
+    return "; the previous one is intact" if os.path.isfile(path) else ""
+
+
+def _space(path: str) -> str:
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+    except OSError:
+        return ""
+    return f" ({st.f_bavail * st.f_frsize // 1024} kB left on its file system)"
 
 
 def checkpoint_path(path: str) -> str:
@@ -231,7 +257,7 @@ def _bad_tensor(obj: Any, where: str) -> str | None:
 
 def write_json(path: str, obj: Any) -> None:
     data = json.dumps(obj, indent=2, sort_keys=True, default=_jsonable).encode() + b"\n"
-    atomic_write(path, lambda f: f.write(data))
+    _writing(path, lambda: atomic_write(path, lambda f: f.write(data)))
 
 
 def _jsonable(x: Any) -> Any:

@@ -40,7 +40,8 @@ def user_errors(run_dir: str | None = None):
         kept = os.path.join(run_dir, "checkpoint.pt") if run_dir else None
         # only one this run wrote (a reused hydra.run.dir may hold an earlier run's)
         kept = (f" (the run's last checkpoint is kept: {kept})"
-                if kept and os.path.isfile(kept) and os.path.getmtime(kept) >= _STARTED else "")
+                if kept and os.path.isfile(kept) and os.path.getmtime(kept) >= _STARTED
+                and "intact" not in str(e) else "")
         print(f"error: {e}{kept}", file=sys.stderr)
         _remove_if_unused(run_dir)
         sys.exit(getattr(e, "exit_status", 2))

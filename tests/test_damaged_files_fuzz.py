@@ -359,3 +359,28 @@ def test_a_run_folder_that_cannot_be_written_is_refused_before_hydra_makes_it(tm
         cli.check_writable([train, "algo.iterations=2"], "train")
     monkeypatch.chdir(tmp_path)
     cli.check_writable([train, "algo.iterations=2"], "train")       # writable: nothing said
+
+
+def test_a_checkpoint_write_the_disk_refuses_is_one_line_and_keeps_the_previous(tmp_path, monkeypatch):
+    import errno
+
+    import torch
+
+    from nmdp_torch import checkpoint
+    path = str(tmp_path / "checkpoint.pt")
+    checkpoint.save_checkpoint(path, {"iteration": 1})
+    before = open(path, "rb").read()
+
+    def short_write(obj, f):     # what torch.save raised on a full tmpfs
+        f.write(b"PK")
+        raise RuntimeError("[enforce fail at inline_container.cc:671] . unexpected pos 4992 vs 4944")
+    monkeypatch.setattr(torch, "save", short_write)
+    with pytest.raises(UserError, match=r"cannot write .*checkpoint.pt: the write was cut short .*the previous one is intact"):
+        checkpoint.save_checkpoint(path, {"iteration": 2})
+    assert open(path, "rb").read() == before and os.listdir(tmp_path) == ["checkpoint.pt"]
+
+    def full(*a, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(checkpoint, "atomic_write", full)
+    with pytest.raises(UserError, match=r"cannot write .*metrics.json: No space left on device$"):
+        checkpoint.write_json(str(tmp_path / "metrics.json"), {"a": 1})
