@@ -286,11 +286,38 @@ def _setup(cfg: DictConfig) -> None:
     seed_everything(int(cfg.seed))
 
 
+#: the open train.log whose lock this process holds (released when the process ends, however)
+_LOCK = None
+
+
+def _lock_run_dir(run_dir: str) -> None:
+    """One train.py per run folder: a second one (two resumes into the same hydra.run.dir) would
+    interleave its checkpoints and TensorBoard events with the first's. The lock is an flock on
+    the folder's train.log, which the kernel releases when the process ends, killed or not."""
+    global _LOCK
+    import fcntl
+    if os.environ.get("RANK", "0") != "0":     # torchrun: rank 0 writes the run folder
+        return
+    try:
+        f = open(os.path.join(run_dir, "train.log"), "a")
+    except OSError:
+        return                  # no train.log to lock: the writes themselves will say why
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise UserError(f"another train.py is running in {run_dir} (it holds the lock on its train.log): "
+                        f"wait for it to end, or give this run another hydra.run.dir") from None
+    _LOCK = f
+
+
 def run_train(cfg: DictConfig) -> dict:
     from .trainers import build_trainer
     from .trainers.base import report
 
     run_dir = _run_dir()
+    with user_errors():          # not run_dir: it is the other run's, which must be left as it is
+        _lock_run_dir(run_dir)
     with user_errors(run_dir):
         validate(cfg)                              # every range, before any work
         distributed.init()

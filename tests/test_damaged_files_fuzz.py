@@ -384,3 +384,18 @@ def test_a_checkpoint_write_the_disk_refuses_is_one_line_and_keeps_the_previous(
     monkeypatch.setattr(checkpoint, "atomic_write", full)
     with pytest.raises(UserError, match=r"cannot write .*metrics.json: No space left on device$"):
         checkpoint.write_json(str(tmp_path / "metrics.json"), {"a": 1})
+
+
+def test_a_second_train_py_in_the_same_run_folder_is_refused(tmp_path, monkeypatch):
+    # two resumes into one hydra.run.dir both ran, interleaving checkpoints and TensorBoard events
+    from nmdp_torch import cli
+    monkeypatch.setattr(cli, "_LOCK", None)
+    cli._lock_run_dir(str(tmp_path))
+    first = cli._LOCK
+    try:
+        with pytest.raises(UserError, match="another train.py is running in"):
+            cli._lock_run_dir(str(tmp_path))      # a second open file description: as another process
+    finally:
+        first.close()
+    cli._lock_run_dir(str(tmp_path))              # released with its holder
+    cli._LOCK.close()
