@@ -399,3 +399,22 @@ def test_a_second_train_py_in_the_same_run_folder_is_refused(tmp_path, monkeypat
         first.close()
     cli._lock_run_dir(str(tmp_path))              # released with its holder
     cli._LOCK.close()
+
+
+@pytest.mark.parametrize("q0", [1e300, -1e300, 1e101])
+def test_a_cost_beyond_float64s_room_is_refused_naming_the_state(tmp_path, q0):
+    # q = 1e300 trained to 'non-finite grad_norm' at iteration 1 in every formulation
+    a = _ring()
+    a["q"][1] = q0
+    with pytest.raises(ProblemError, match=r"q\[1\]: \|q\| exceeds 1e\+100"):
+        load_lmdp_file(_save(tmp_path, a)).validate("ihd", 0.9)
+
+
+def test_a_cost_at_the_limit_is_solved_exactly(tmp_path):
+    from nmdp_torch.exact.lmdp import solve
+    a = _ring(4, q=1e100)
+    p = load_lmdp_file(_save(tmp_path, a)).validate("ihd", 0.5)
+    # IHD with a deterministic-looking optimum: from state 2 the cheapest plan is to move right at
+    # once; v(2) = q + γ v(3) - log P0(3|2) costs, all dominated by q = 1e100
+    v = solve(p, "ihd", 0.5).v
+    assert np.isfinite(v.numpy()).all() and float(v[2]) == pytest.approx(1e100, rel=1e-9)

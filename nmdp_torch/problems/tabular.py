@@ -29,6 +29,7 @@ from ..formulation import Formulation
 from .successors import Successors
 
 ROW_SUM_TOL = 1e-9
+COST_LIMIT = 1e100      # largest |q| a problem may have (TabularProblem.validate)
 FORMULATIONS = ("fe", "ihd", "ih")
 
 
@@ -150,6 +151,10 @@ class TabularProblem:
             i = int(torch.nonzero(off)[0])
             raise ProblemError("P0_data", f"row sums to {float(sums[i]):.12g}, not 1 (tolerance {ROW_SUM_TOL:g})", i)
         _first_bad("q", ~torch.isfinite(self.q), "is not finite")
+        # finite is not enough: values, Bellman residuals, gradients and their squares multiply q by
+        # visit counts and by itself (q = 1e300 trained to 'non-finite grad_norm' at iteration 1)
+        _first_bad("q", self.q.abs() > COST_LIMIT, f"|q| exceeds {COST_LIMIT:g}, beyond which float64 has no room "
+                   "for the values and gradients built from it: rescale the costs")
         _first_bad("mu0", ~torch.isfinite(self.mu0) | (self.mu0 < 0), "is negative or non-finite")
         total = float(self.mu0.sum())
         if abs(total - 1) > ROW_SUM_TOL:
