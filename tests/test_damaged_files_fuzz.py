@@ -430,3 +430,14 @@ def test_an_nmdp_problem_without_an_exact_optimum_is_one_line(tmp_path):
     line = _one_line(r, status=1)
     assert "no exact optimum for this NMDP problem (NMDP value iteration did not converge" in line
     assert not (tmp_path / "out").exists()
+
+
+def test_features_beyond_float64s_room_are_refused_naming_the_state(tmp_path):
+    # critic=lstd critic.features=problem: 'non-finite grad_norm' at iteration 1
+    a = _ring()
+    a["features"] = np.ones((4, 2))
+    a["features"][2, 1] = 1e300
+    with pytest.raises(ProblemError, match=r"features\[2\]: has an entry beyond 1e\+100"):
+        load_lmdp_file(_save(tmp_path, a)).validate("fe")
+    a["features"][2, 1] = 1e100
+    load_lmdp_file(_save(tmp_path, a)).validate("fe")

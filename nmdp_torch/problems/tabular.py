@@ -162,6 +162,10 @@ class TabularProblem:
         if self.features is not None:
             rows = ~torch.isfinite(self.features).all(dim=1)
             _first_bad("features", rows, "has a non-finite entry")
+            # LSTD forms products of features with each other and with the costs (1e300 features: a
+            # non-finite gradient at iteration 1)
+            _first_bad("features", (self.features.abs() > COST_LIMIT).any(dim=1),
+                       f"has an entry beyond {COST_LIMIT:g}: rescale the features")
         # Terminal states are absorbing: their only successor is themselves.
         first = self.indices[self.indptr[:-1].clamp(max=self.nnz - 1)]
         absorbing = (self.degree == 1) & (first == torch.arange(n))
