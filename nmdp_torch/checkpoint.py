@@ -66,7 +66,33 @@ def to_host(obj: Any) -> Any:
 
 def save_checkpoint(path: str, payload: dict[str, Any]) -> None:
     payload = to_host({"format": FORMAT, **payload})
-    atomic_write(path, lambda f: torch.save(payload, f))
+    _writing(path, lambda: atomic_write(path, lambda f: torch.save(payload, f)))
+
+
+def _writing(path: str, write) -> None:
+    """Run ``write``; a write the disk refuses (full, read-only, gone) becomes one line that says
+    the file at ``path`` before it is intact (the write went to a temporary file)."""
+    try:
+        write()
+    except OSError as e:
+        raise UserError(f"cannot write {path}: {e.strerror or type(e).__name__}{_kept(path)}") from None
+    except RuntimeError as e:     # torch's stream writer reports a short write as its own RuntimeError
+        text = str(e)
+        if not any(m in text for m in ("unexpected pos", "failed writing", "file write failed")):
+            raise
+        raise UserError(f"cannot write {path}: the write was cut short{_space(path)}{_kept(path)}") from None
+
+
+def _kept(path: str) -> str:
+    return "; the previous one is intact" if os.path.isfile(path) else ""
+
+
+def _space(path: str) -> str:
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+    except OSError:
+        return ""
+    return f" ({st.f_bavail * st.f_frsize // 1024} kB left on its file system)"
 
 
 def checkpoint_path(path: str) -> str:
@@ -75,6 +101,10 @@ def checkpoint_path(path: str) -> str:
     path = os.path.expanduser(str(path))
     if os.path.isdir(path):
         inner = os.path.join(path, "checkpoint.pt")
+        if os.path.islink(inner) and not os.path.exists(inner):
+            raise UserError(f"{inner}: a symbolic link that cannot be followed (dangling or a loop)")
+        if os.path.isdir(inner):
+            raise UserError(f"{inner}: is a folder, not a checkpoint file")
         if not os.path.isfile(inner):
             raise UserError(f"{path} is a folder without a checkpoint.pt: give a checkpoint file or a run folder "
                             f"that has one")
@@ -85,10 +115,15 @@ def checkpoint_path(path: str) -> str:
 def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     path = checkpoint_path(path)
     if not os.path.isfile(path):
+        if os.path.islink(path) and not os.path.exists(path):
+            raise UserError(f"{path}: a symbolic link that cannot be followed (dangling or a loop)")
         raise UserError(f"checkpoint not found: {path}")
     foreign = f"{path}: not a checkpoint written by this program"
-    with open(path, "rb") as f:
-        head = f.read(4)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:      # no read permission, an I/O error
+        raise UserError(f"{path}: cannot read the checkpoint ({e.strerror or type(e).__name__})") from None
     if not head:
         raise UserError(f"{path}: empty file, not a checkpoint")
     if head != b"PK\x03\x04":     # torch.save writes a zip archive
@@ -103,12 +138,73 @@ def load_checkpoint(path: str, map_location: str | torch.device = "cpu") -> dict
     except Exception as e:            # a CRC error, a missing record: the archive is damaged
         first = (str(e).strip().splitlines() or [""])[0]
         raise UserError(f"{path}: damaged checkpoint ({type(e).__name__}: {first})") from None
+    if isinstance(ckpt, dict) and isinstance(ckpt.get("format"), int) and ckpt["format"] != FORMAT and "config" in ckpt:
+        raise UserError(f"{path}: a checkpoint of format {ckpt['format']} (another version of this program); "
+                        f"this version reads format {FORMAT}")
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT or "config" not in ckpt:
         raise UserError(f"{foreign} (a PyTorch file without an nmdp_torch checkpoint's format {FORMAT})")
     problem = _damage(ckpt)
     if problem:
         raise UserError(f"{path}: damaged checkpoint ({problem}; use an earlier checkpoint)")
     return ckpt
+
+
+def saved_config(ckpt: dict[str, Any], path: str = "checkpoint"):
+    """The checkpoint's config typed by this version's schemas (as Hydra types a composed one),
+    so that a value an edit or another version left of the wrong type or out of range is one
+    line here, not a traceback from deep inside the build (``height: -3`` reached numpy)."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from . import config as schemas
+    from .config.validate import validate
+    saved = OmegaConf.create(ckpt["config"])
+    typed = OmegaConf.structured(schemas.TrainConfig)
+    try:
+        for group, module in schemas.GROUPS.items():
+            name = str(saved[group].name)
+            if name not in module.SCHEMAS:
+                raise UserError(f"{path}: damaged checkpoint (its config names {group}={name}, which this version "
+                                f"does not have: {', '.join(module.SCHEMAS)})")
+            typed[group] = OmegaConf.structured(module.SCHEMAS[name])
+        typed = OmegaConf.merge(typed, saved)
+    except OmegaConfBaseException as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0].strip()
+        raise UserError(f"{path}: damaged checkpoint (its config does not fit this version's schema: {first})") from None
+    try:
+        validate(typed)
+    except UserError as e:
+        raise UserError(f"{path}: damaged checkpoint (its config: {e})") from None
+    return typed
+
+
+def state_misfit(fresh: Any, saved: Any, where: str = "state") -> str | None:
+    """Where a checkpoint's state differs from the state a freshly built trainer writes, in
+    words, or None: a tensor of another dtype (loading would cast it: a bool tilt read as 0/1,
+    float16 rounded), a tensor that is not one, and in a module's state (a mapping of tensors)
+    or the state's top level an entry missing or one the trainer never writes. Shapes are left
+    to ``load_state_dict``, which names them; lists and numbers to the trainer."""
+    if isinstance(fresh, torch.Tensor):
+        if not isinstance(saved, torch.Tensor):
+            return f"{where} is a {type(saved).__name__}, not a tensor"
+        if saved.dtype != fresh.dtype:
+            return f"{where} has dtype {saved.dtype}, where the trainer's is {fresh.dtype}"
+        return None
+    if not isinstance(fresh, dict):
+        return None
+    if not isinstance(saved, dict):
+        return f"{where} is a {type(saved).__name__}, not a mapping"
+    strict = where == "state" or (bool(fresh) and all(isinstance(v, torch.Tensor) for v in fresh.values()))
+    for key, value in fresh.items():
+        if key not in saved:
+            if strict:
+                return f"{where}/{key} is missing"
+            continue
+        found = state_misfit(value, saved[key], f"{where}/{key}")
+        if found:
+            return found
+    extra = [k for k in saved if k not in fresh] if strict else []
+    return f"{where}/{extra[0]} is not an entry this trainer writes" if extra else None
 
 
 def _damage(ckpt: dict[str, Any]) -> str | None:
@@ -129,6 +225,9 @@ def _damage(ckpt: dict[str, Any]) -> str | None:
         return "'overrides' holds something other than strings"
     if ckpt["torch_rng"].dtype != torch.uint8:
         return f"'torch_rng' has dtype {ckpt['torch_rng'].dtype}"
+    want = torch.get_rng_state().shape      # torch.set_rng_state refuses any other size
+    if ckpt["torch_rng"].shape != want:
+        return f"'torch_rng' has shape {tuple(ckpt['torch_rng'].shape)}, a torch RNG state {tuple(want)}"
     try:
         cfg = OmegaConf.create(ckpt["config"])
     except Exception as e:
@@ -158,7 +257,7 @@ def _bad_tensor(obj: Any, where: str) -> str | None:
 
 def write_json(path: str, obj: Any) -> None:
     data = json.dumps(obj, indent=2, sort_keys=True, default=_jsonable).encode() + b"\n"
-    atomic_write(path, lambda f: f.write(data))
+    _writing(path, lambda: atomic_write(path, lambda f: f.write(data)))
 
 
 def _jsonable(x: Any) -> Any:

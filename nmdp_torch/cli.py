@@ -13,7 +13,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from . import config, distributed
-from .checkpoint import checkpoint_path, load_checkpoint, write_json
+from .checkpoint import checkpoint_path, load_checkpoint, saved_config, state_misfit, write_json
 from .config.validate import GROUPS, validate
 from .errors import NonFiniteError, StateMismatchError, UserError
 from .exact.evaluation import NumericalError
@@ -40,7 +40,8 @@ def user_errors(run_dir: str | None = None):
         kept = os.path.join(run_dir, "checkpoint.pt") if run_dir else None
         # only one this run wrote (a reused hydra.run.dir may hold an earlier run's)
         kept = (f" (the run's last checkpoint is kept: {kept})"
-                if kept and os.path.isfile(kept) and os.path.getmtime(kept) >= _STARTED else "")
+                if kept and os.path.isfile(kept) and os.path.getmtime(kept) >= _STARTED
+                and "intact" not in str(e) else "")
         print(f"error: {e}{kept}", file=sys.stderr)
         _remove_if_unused(run_dir)
         sys.exit(getattr(e, "exit_status", 2))
@@ -48,13 +49,25 @@ def user_errors(run_dir: str | None = None):
         # kept in the run's log: the run folder has a story to tell (and its last good checkpoint)
         say(f"error: {e}")
         sys.exit(1)
-    except (MemoryError, RuntimeError) as e:
-        # numpy's and torch's allocators: a problem, horizon or batch too large for this machine
+    except RuntimeError as e:
         text = str(e)
-        if not isinstance(e, MemoryError) and not any(
-                m in text for m in ("can't allocate memory", "Cannot allocate memory", "out of memory")):
-            raise
+        if text.startswith("NMDP value iteration did not converge"):
+            # the exact NMDP solver's known limit (docs/MATH.md §2, 'Not fixed'): no optimum to measure against,
+            # said in one line; a first-exit negative-cost cycle (v = -inf) ends here too
+            say(f"error: no exact optimum for this NMDP problem ({text}): it may have no finite optimum "
+                f"(a cycle of negative cost among non-terminal states) or need more sweeps than the solver "
+                f"allows (gamma very near 1, costs ~1e4 with formulation=ih)")
+            _remove_if_unused(run_dir)
+            sys.exit(1)
+        if not any(m in text for m in ("can't allocate memory", "Cannot allocate memory", "out of memory")):
+            raise      # torch's allocator: as MemoryError below
         first = (text.strip().splitlines() or [type(e).__name__])[0].strip()
+        say(f"error: out of memory ({first}): make the problem, horizon or number of rollouts smaller")
+        _remove_if_unused(run_dir)
+        sys.exit(1)
+    except MemoryError as e:
+        # numpy's and torch's allocators: a problem, horizon or batch too large for this machine
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0].strip()
         say(f"error: out of memory ({first}): make the problem, horizon or number of rollouts smaller")
         _remove_if_unused(run_dir)
         sys.exit(1)
@@ -106,6 +119,54 @@ def check_composes(argv: list[str], config_name: str) -> None:
         sys.exit(2)
     finally:
         GlobalHydra.instance().clear()
+
+
+def check_writable(argv: list[str], config_name: str) -> None:
+    """Refuse, before Hydra makes the run folder and before any work, a run folder that cannot be
+    written (a read-only file system, a folder without write permission): Hydra's own attempt
+    is an OSError traceback (or 'Unable to configure handler' for a read-only folder that
+    exists), and a run that got past it would train and then lose its checkpoint."""
+    if any(a in ("-h", "--help", "--hydra-help") or a.startswith("--cfg") for a in argv[1:]):
+        return
+    sweep = any(a in ("-m", "--multirun") for a in argv[1:])
+    key = "hydra.sweep.dir" if sweep else "hydra.run.dir"
+    given = [a.split("=", 1)[1] for a in argv[1:] if a.startswith(key + "=")]
+    if given:
+        target = given[-1]
+    else:
+        from omegaconf import OmegaConf
+        yaml = os.path.join(os.path.dirname(os.path.abspath(argv[0])), "conf", f"{config_name}.yaml")
+        try:      # unresolved: ${now:...} has no resolver outside Hydra
+            node = OmegaConf.to_container(OmegaConf.load(yaml), resolve=False)
+            for part in key.split("."):
+                node = node.get(part, {}) if isinstance(node, dict) else {}
+        except Exception:        # no conf to read: Hydra will say what is wrong
+            return
+        target = node if isinstance(node, str) and node else "outputs"
+    # the part Hydra's interpolations (${now:...}, ${problem.name}) leave fixed, and of that the
+    # deepest folder that exists: what Hydra writes into or creates its folders in
+    fixed = os.path.expanduser(target.split("${", 1)[0].strip("'\"")) or "."
+    folder = os.path.abspath(fixed)
+    while not os.path.isdir(folder):
+        if os.path.lexists(folder):
+            print(f"error: {key}={target}: {folder} exists and is not a folder", file=sys.stderr)
+            sys.exit(2)
+        folder = os.path.dirname(folder)
+    writable = os.access(folder, os.W_OK | os.X_OK)
+    if writable and os.path.isfile(os.path.join(folder, "train.log")):
+        writable = os.access(os.path.join(folder, "train.log"), os.W_OK)
+    if not writable:
+        why = "a read-only file system" if _read_only_fs(folder) else "no write permission"
+        print(f"error: cannot write the run folder: {folder} ({why}); give a writable one with "
+              f"{key}=...", file=sys.stderr)
+        sys.exit(2)
+
+
+def _read_only_fs(folder: str) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except (OSError, AttributeError):
+        return False
 
 
 def _one_line_composition_error(e: BaseException, overrides: list[str], conf: str) -> str:
@@ -179,6 +240,23 @@ def resume_argv(argv: list[str]) -> list[str]:
     return [argv[0], *saved, *argv[1:]]
 
 
+def _check_state_fits(trainer, ckpt: dict, path: str) -> None:
+    """Refuse a checkpoint state that ``load_state_dict`` would take but cast or drop (see
+    :func:`~nmdp_torch.checkpoint.state_misfit`), naming the entry."""
+    found = state_misfit(trainer.state_dict(), ckpt["state"])
+    if found:
+        raise UserError(f"{path}: damaged checkpoint ({found}; it was edited or written by another trainer or "
+                        f"version)")
+
+
+def _check_restored_finite(trainer, path: str) -> None:
+    """A trainer stops before it saves a non-finite parameter, so one read back is damage (an inf
+    tilt evaluated as 'the policy never exits')."""
+    bad = [name for name, p in trainer.named_parameters() if not bool(torch.isfinite(p).all())]
+    if bad:
+        raise UserError(f"{path}: damaged checkpoint (non-finite values in {bad[0]}; a trainer never saves them)")
+
+
 def _check_same_groups(cfg: DictConfig, saved: DictConfig) -> None:
     changed = [f"{g}={cfg[g].name} (checkpoint: {g}={saved[g].name})" for g in GROUPS
                if str(config.value(cfg[g].name)) != str(config.value(saved[g].name))]
@@ -220,11 +298,38 @@ def _setup(cfg: DictConfig) -> None:
     seed_everything(int(cfg.seed))
 
 
+#: the open train.log whose lock this process holds (released when the process ends, however)
+_LOCK = None
+
+
+def _lock_run_dir(run_dir: str) -> None:
+    """One train.py per run folder: a second one (two resumes into the same hydra.run.dir) would
+    interleave its checkpoints and TensorBoard events with the first's. The lock is an flock on
+    the folder's train.log, which the kernel releases when the process ends, killed or not."""
+    global _LOCK
+    import fcntl
+    if os.environ.get("RANK", "0") != "0":     # torchrun: rank 0 writes the run folder
+        return
+    try:
+        f = open(os.path.join(run_dir, "train.log"), "a")
+    except OSError:
+        return                  # no train.log to lock: the writes themselves will say why
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise UserError(f"another train.py is running in {run_dir} (it holds the lock on its train.log): "
+                        f"wait for it to end, or give this run another hydra.run.dir") from None
+    _LOCK = f
+
+
 def run_train(cfg: DictConfig) -> dict:
     from .trainers import build_trainer
     from .trainers.base import report
 
     run_dir = _run_dir()
+    with user_errors():          # not run_dir: it is the other run's, which must be left as it is
+        _lock_run_dir(run_dir)
     with user_errors(run_dir):
         validate(cfg)                              # every range, before any work
         distributed.init()
@@ -246,6 +351,7 @@ def run_train(cfg: DictConfig) -> dict:
         trainer.overrides = overrides
         if ckpt is not None:
             trainer.check_resumable(ckpt)
+            _check_state_fits(trainer, ckpt, resume)
             try:
                 trainer.restore(ckpt)
             except StateMismatchError as e:
@@ -258,6 +364,7 @@ def run_train(cfg: DictConfig) -> dict:
                                 f"trainer these settings build ({e.detail}); a resumed run keeps the settings its "
                                 f"state was built with (the model, the policy's size): drop the ones that "
                                 f"change it") from None
+            _check_restored_finite(trainer, resume)
             trainer.resumed_from = resume
         if distributed.is_main():
             say(f"run dir: {run_dir}")
@@ -275,13 +382,15 @@ def run_evaluate(cfg: DictConfig) -> dict:
         validate(cfg)
         path = checkpoint_path(cfg.checkpoint)      # a run folder: its checkpoint.pt
         ckpt = load_checkpoint(path)
-        train_cfg = OmegaConf.create(ckpt["config"])
+        train_cfg = saved_config(ckpt, checkpoint_path(path))    # typed and range-checked, as train.py's
         train_cfg.device = cfg.device              # evaluate.py's device, checked by the trainer
         torch.set_num_threads(max(1, int(cfg.num_threads)))
         seed_everything(int(cfg.seed))
         out_dir = _run_dir()
         trainer = build_trainer(train_cfg, out_dir)
+        _check_state_fits(trainer, ckpt, checkpoint_path(path))
         trainer.restore(ckpt)
+        _check_restored_finite(trainer, checkpoint_path(path))
         metrics = trainer.evaluate(cfg, out_dir)
         metrics = {"checkpoint": os.path.abspath(path), "iteration": trainer.iteration, **metrics}
         path = os.path.join(out_dir, "metrics.json")

@@ -29,6 +29,7 @@ from ..formulation import Formulation
 from .successors import Successors
 
 ROW_SUM_TOL = 1e-9
+COST_LIMIT = 1e100      # largest |q| a problem may have (TabularProblem.validate)
 FORMULATIONS = ("fe", "ihd", "ih")
 
 
@@ -150,6 +151,10 @@ class TabularProblem:
             i = int(torch.nonzero(off)[0])
             raise ProblemError("P0_data", f"row sums to {float(sums[i]):.12g}, not 1 (tolerance {ROW_SUM_TOL:g})", i)
         _first_bad("q", ~torch.isfinite(self.q), "is not finite")
+        # finite is not enough: values, Bellman residuals, gradients and their squares multiply q by
+        # visit counts and by itself (q = 1e300 trained to 'non-finite grad_norm' at iteration 1)
+        _first_bad("q", self.q.abs() > COST_LIMIT, f"|q| exceeds {COST_LIMIT:g}, beyond which float64 has no room "
+                   "for the values and gradients built from it: rescale the costs")
         _first_bad("mu0", ~torch.isfinite(self.mu0) | (self.mu0 < 0), "is negative or non-finite")
         total = float(self.mu0.sum())
         if abs(total - 1) > ROW_SUM_TOL:
@@ -157,6 +162,10 @@ class TabularProblem:
         if self.features is not None:
             rows = ~torch.isfinite(self.features).all(dim=1)
             _first_bad("features", rows, "has a non-finite entry")
+            # LSTD forms products of features with each other and with the costs (1e300 features: a
+            # non-finite gradient at iteration 1)
+            _first_bad("features", (self.features.abs() > COST_LIMIT).any(dim=1),
+                       f"has an entry beyond {COST_LIMIT:g}: rescale the features")
         # Terminal states are absorbing: their only successor is themselves.
         first = self.indices[self.indptr[:-1].clamp(max=self.nnz - 1)]
         absorbing = (self.degree == 1) & (first == torch.arange(n))
@@ -167,6 +176,9 @@ class TabularProblem:
             if form.first_exit:
                 self._validate_first_exit()
             if form.average_cost:
+                if n < 2:
+                    raise ProblemError("q", "the average-cost formulation needs at least 2 states (with one "
+                                       "there is no choice: the average cost is q); use formulation=ihd")
                 self._validate_unichain()
         if self.cost_type not in ("lmdp", "nmdp"):
             raise ProblemError("cost_type", f"must be 'lmdp' or 'nmdp', got {self.cost_type!r}")
@@ -175,12 +187,70 @@ class TabularProblem:
     def _validate_first_exit(self) -> None:
         if not bool(self.terminal.any()):
             raise ProblemError("terminal", "first exit needs at least one terminal state")
+        if bool(self.terminal.all()):
+            raise ProblemError("terminal", "every state is terminal: first exit needs a non-terminal state "
+                               "(there is nothing to decide)")
+        if float(self.mu0[~self.terminal].sum()) <= 0.0:
+            raise ProblemError("mu0", "puts all its mass on terminal states: every first-exit run ends before "
+                               "its first step (J = mu0 . q), so there is nothing to learn")
         # Backward reachability from the terminal set over P0's graph.
         reach = reachable_to(self.scipy_P0(), self.terminal.numpy())
         stuck = ~reach & ~self.terminal.numpy()
         if stuck.any():
             raise ProblemError("terminal", "no terminal state is reachable from this non-terminal state "
                                "(first exit would never end)", int(np.flatnonzero(stuck)[0]))
+        if self.cost_type == "lmdp":
+            self._validate_first_exit_finite()
+
+    def _validate_first_exit_finite(self) -> None:
+        """A first-exit LMDP has a finite optimal value only if lingering among the non-terminal
+        states forever is not free (docs/MATH.md §2): z solves z_N = G z_N + b with
+        G = diag(e^{−q}) P0 on the non-terminal states N and b > 0 where an edge exits, so a
+        positive finite z exists iff the Perron root of G is below 1. Where some q < 0 and a
+        strongly connected component of N has root ≥ 1, the optimum stays there forever at a cost
+        rate −log root ≤ 0 per step, v = −∞ and every solver's answer would be meaningless. The
+        root of each component lies between its smallest and largest row sum (Collatz–Wielandt);
+        those the bounds leave open get a dense eigensolve up to 2000 states; larger ones are
+        refused only when the lower bound already settles it."""
+        q = self.q.numpy()
+        N = np.flatnonzero(~self.terminal.numpy())
+        if (q[N] >= 0).all():
+            return      # G <= P0 on N, whose root is below 1 since every state there reaches a terminal
+        P = self.scipy_P0()[N][:, N].tocsr()
+        ncomp, labels = csgraph.connected_components(P, directed=True, connection="strong")
+        C = P.tocoo()
+        inside = labels[C.row] == labels[C.col]
+        with np.errstate(divide="ignore"):
+            log_r = -q[N] + np.log(np.bincount(C.row[inside], C.data[inside], N.size))
+        lo = np.full(ncomp, np.inf)
+        hi = np.full(ncomp, -np.inf)
+        np.minimum.at(lo, labels, log_r)
+        np.maximum.at(hi, labels, log_r)
+        q_min = np.full(ncomp, np.inf)
+        np.minimum.at(q_min, labels, q[N])
+        # a component without a negative cost has root below 1 (as above); a dense root is trusted
+        # to ~1e-9 (the zero-cost ring of tests/test_exact_fuzz_findings.py has root 1 - 7e-13)
+        for c in np.flatnonzero((hi >= 0) & (q_min < 0)):
+            idx = np.flatnonzero(labels == c)
+            if lo[c] >= 0:
+                root = float(lo[c])   # at least its smallest row sum
+            elif idx.size <= 2000:
+                e = inside & (labels[C.row] == c)
+                local = -np.ones(N.size, dtype=np.int64)
+                local[idx] = np.arange(idx.size)
+                shift = float(q[N][idx].min())
+                G = np.zeros((idx.size, idx.size))
+                np.add.at(G, (local[C.row[e]], local[C.col[e]]), C.data[e] * np.exp(shift - q[N][C.row[e]]))
+                rho = float(np.max(np.abs(np.linalg.eigvals(G))))
+                root = math.log(rho) - shift if rho > 0 else -math.inf
+            else:
+                continue              # only bounds are known and they do not settle it: the solver decides
+            if root >= (0.0 if lo[c] >= 0 else 1e-9):
+                raise ProblemError("q", f"first exit: the non-terminal states of this state's component can stay "
+                                   f"among themselves forever at cost rate {-root:.6g} per step (q plus the KL "
+                                   "of staying), which is not positive, so never exiting is best and the optimal "
+                                   "value is -inf; make q larger there, or use formulation=ihd",
+                                   int(N[idx[0]]))
 
     def _validate_unichain(self) -> None:
         ncomp, labels = csgraph.connected_components(self.scipy_P0(), directed=True, connection="strong")
