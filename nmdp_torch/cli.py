@@ -48,17 +48,12 @@ def user_errors(run_dir: str | None = None):
     except (NonFiniteError, NumericalError, distributed.OutOfSyncError) as e:
         # kept in the run's log: the run folder has a story to tell (and its last good checkpoint)
         say(f"error: {e}")
+        if str(e).startswith("NMDP "):
+            # exact.nmdp refused the problem before training (no finite infimum): nothing to keep
+            _remove_if_unused(run_dir)
         sys.exit(1)
     except RuntimeError as e:
         text = str(e)
-        if text.startswith("NMDP value iteration did not converge"):
-            # the exact NMDP solver's known limit (docs/MATH.md §2, 'Not fixed'): no optimum to measure against,
-            # said in one line; a first-exit negative-cost cycle (v = -inf) ends here too
-            say(f"error: no exact optimum for this NMDP problem ({text}): it may have no finite optimum "
-                f"(a cycle of negative cost among non-terminal states) or need more sweeps than the solver "
-                f"allows (gamma very near 1, costs ~1e4 with formulation=ih)")
-            _remove_if_unused(run_dir)
-            sys.exit(1)
         if not any(m in text for m in ("can't allocate memory", "Cannot allocate memory", "out of memory")):
             raise      # torch's allocator: as MemoryError below
         first = (text.strip().splitlines() or [type(e).__name__])[0].strip()

@@ -422,13 +422,13 @@ def test_a_cost_at_the_limit_is_solved_exactly(tmp_path):
 
 def test_an_nmdp_problem_without_an_exact_optimum_is_one_line(tmp_path):
     # cost_type=nmdp, first exit, a stay-or-step ring at q = -1: a negative-cost cycle (v = -inf);
-    # exact.nmdp's value iteration raised its RuntimeError as a traceback (formulation=ih likewise)
+    # exact.nmdp's value iteration raised its RuntimeError as a traceback; its finite algorithms name the cycle
     from conftest import run_cli
     path = _save(tmp_path, _ring(4, q=-1.0))
     r = run_cli("train.py", "problem=lmdp_file", f"problem.path={path}", "problem.cost_type=nmdp",
                 "algo.iterations=2", "progress=false", "hydra.run.dir=out", cwd=str(tmp_path))
     line = _one_line(r, status=1)
-    assert "no exact optimum for this NMDP problem (NMDP value iteration did not converge" in line
+    assert "NMDP first-exit infimum: staying at state" in line and "the infimum is −∞" in line
     assert not (tmp_path / "out").exists()
 
 

@@ -261,7 +261,12 @@ def _first_exit(problem: TabularProblem, q: np.ndarray) -> np.ndarray:
     n = problem.n
     terminal = problem.terminal.numpy()
     P = problem.scipy_P0().tocoo()
-    keep = ~terminal[P.row] & (P.row != P.col)           # terminals keep v = 0; loops never help
+    loops = ~terminal[P.row] & (P.row == P.col) & (q[P.row] < 0)
+    if loops.any():
+        x = int(P.row[loops][0])
+        raise NumericalError(f"NMDP first-exit infimum: staying at state {x} costs q = {q[x]:.6g} per step "
+                             "for ever, so the infimum is −∞ (a cycle of negative total cost)")
+    keep = ~terminal[P.row] & (P.row != P.col)           # terminals keep v = 0; loops of q ≥ 0 never help
     rows, cols = P.row[keep], P.col[keep]
     # reversed: x' → x with weight q(x'); node n is the source, joined to the terminals at cost 0
     src = np.concatenate([cols, np.full(int(terminal.sum()), n)])
