@@ -61,3 +61,14 @@ def test_callbacks_get_the_logged_scalars_of_every_iteration(tmp_path):
     assert [s[1] for s in steps] == [1, 2, 3, 4]
     # samples are cumulative: every iteration of LSTD actor-critic collects rollouts
     assert all(b[3] > a[3] for a, b in zip(steps, steps[1:]))
+
+
+def test_relative_gap_is_zero_where_objective_and_optimum_agree_to_rounding():
+    """q stored as integers truncated to 0: J = 0 against J* = 6e-17 read a gap of −1 (−100 %)."""
+    import pytest
+
+    from nmdp_torch.trainers.base import relative_gap
+    assert relative_gap(0.0, 6e-17) == 0.0
+    assert relative_gap(18.0009, 17.9849) == pytest.approx(0.016 / 17.9849)
+    assert relative_gap(1e-3, 1e-6) == pytest.approx(999.0)       # a real gap above a tiny optimum stays relative
+    assert relative_gap(17.9849 * (1 + 1e-14), 17.9849) == 0.0

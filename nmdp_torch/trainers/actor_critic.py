@@ -42,7 +42,7 @@ from ..problems.successors import Successors
 from ..rollouts.certificate import tabular_certificate_metrics
 from ..rollouts.tabular import Trajectories, sample_trajectories
 from ..seeding import generator
-from .base import Trainer
+from .base import Trainer, relative_gap
 
 
 @dataclass
@@ -329,8 +329,7 @@ class ActorCriticTrainer(Trainer):
         return out
 
     def relative_gap(self, J: float) -> float:
-        J_star = self.optimum.objective
-        return (J - J_star) / max(abs(J_star), 1e-300)
+        return relative_gap(J, self.optimum.objective)
 
     def should_stop(self, scalars: dict[str, float]) -> bool:
         """Stop at the target gap, or (exact gradients) once no step decreases J any more."""

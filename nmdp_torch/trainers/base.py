@@ -226,6 +226,14 @@ class Trainer:
                                  f"Last good checkpoint: {where}")
 
 
+def relative_gap(J: float, J_star: float) -> float:
+    """(J − J*)/|J*|, and 0 where J and J* agree to rounding: with J* = 6e-17 (an optimum of 0
+    up to rounding) and J = 0 the plain ratio read −1, a 100 % gap below the optimum."""
+    if abs(J - J_star) <= 1e-12 * max(1.0, abs(J), abs(J_star)):
+        return 0.0
+    return (J - J_star) / max(abs(J_star), 1e-300)
+
+
 def check_device(device: str, algo: str, cpu_only: str | None = "it has no device code path",
                  world_size: int = 1) -> torch.device:
     """The torch device of ``device=...`` for a trainer family, or one line saying why not.

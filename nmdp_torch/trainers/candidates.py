@@ -42,7 +42,7 @@ from ..rollouts.candidates import CandidateTrajectories, sample_candidate_trajec
 from ..rollouts.certificate import candidate_path_costs, optimum_estimate
 from ..seeding import generator
 from .actor_critic import TruncationWarning, tilted_policy_step
-from .base import Trainer
+from .base import Trainer, relative_gap
 
 
 def resolve_candidate_defaults(a, m: int) -> None:
@@ -139,7 +139,7 @@ class CandidateActorCriticTrainer(Trainer):
         return None if self.reference is None else float(self.reference["optimum_discretised"])
 
     def gap(self, J: float) -> float | None:
-        return None if self.optimum is None else (J - self.optimum) / abs(self.optimum)
+        return None if self.optimum is None else relative_gap(J, self.optimum)
 
     # ------------------------------------------------------------------ one iteration
     def train_step(self, iteration: int) -> dict[str, float]:
