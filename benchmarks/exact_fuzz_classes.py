@@ -199,6 +199,14 @@ def _fe_version(P, rng, k=1, q_terminal=None):
     return P, T
 
 
+def _every_formulation(tag, P, q, rng, gamma):
+    """The problem as first exit (one terminal made of it), IHD at ``gamma`` and IH."""
+    Pf, T = _fe_version(P, rng, 1)
+    yield tag, Pf, q, T, "fe", None
+    yield tag, P, q, None, "ihd", gamma
+    yield tag, P, q, None, "ih", None
+
+
 def gen_gamma_extreme(rng, count):
     """IHD with γ = 1 − 1e-6 … 1 − 1e-12 (the default fuzz stops at 0.9999)."""
     for s in range(count):
@@ -229,10 +237,7 @@ def gen_extreme_q(rng, count):
         mode = s % 3
         q = [10.0 ** rng.uniform(2, 4, n), 10.0 ** rng.uniform(-300, -200, n),
              np.where(rng.uniform(size=n) < .5, 10.0 ** rng.uniform(-300, -1, n), rng.uniform(1e3, 1e4, n))][mode]
-        Pf, T = _fe_version(P, rng, 1)
-        yield f"q-mode{mode} n={n} s{s}", Pf, q, T, "fe", None
-        yield f"q-mode{mode} n={n} s{s}", P, q, None, "ihd", 0.99
-        yield f"q-mode{mode} n={n} s{s}", P, q, None, "ih", None
+        yield from _every_formulation(f"q-mode{mode} n={n} s{s}", P, q, rng, 0.99)
 
 
 def gen_tiny_p0(rng, count):
@@ -250,10 +255,7 @@ def gen_tiny_p0(rng, count):
         P[weak] = P[weak] * np.where(np.roll(np.eye(n), 1, 1)[weak] > 0, 10.0 ** rng.uniform(-200, -20), 1.0)
         P = P / P.sum(1, keepdims=True)
         q = rng.uniform(0, 5, n)
-        Pf, T = _fe_version(P, rng, 1)
-        yield f"tinyP{'sub' if s % 2 == 0 else ''} n={n} s{s}", Pf, q, T, "fe", None
-        yield f"tinyP n={n} s{s}", P, q, None, "ihd", 0.999
-        yield f"tinyP n={n} s{s}", P, q, None, "ih", None
+        yield from _every_formulation(f"tinyP{'sub' if s % 2 == 0 else ''} n={n} s{s}", P, q, rng, 0.999)
 
 
 def gen_terminals(rng, count):

@@ -46,11 +46,10 @@ def user_errors(run_dir: str | None = None):
         _remove_if_unused(run_dir)
         sys.exit(getattr(e, "exit_status", 2))
     except (NonFiniteError, NumericalError, distributed.OutOfSyncError) as e:
-        # kept in the run's log: the run folder has a story to tell (and its last good checkpoint)
+        # kept in the run's log where the run folder has a story to tell (a curve, a last good
+        # checkpoint); a refusal before any work (exact.nmdp: no finite infimum) leaves no folder
         say(f"error: {e}")
-        if str(e).startswith("NMDP "):
-            # exact.nmdp refused the problem before training (no finite infimum): nothing to keep
-            _remove_if_unused(run_dir)
+        _remove_if_unused(run_dir)
         sys.exit(1)
     except RuntimeError as e:
         text = str(e)

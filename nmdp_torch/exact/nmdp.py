@@ -225,7 +225,7 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
         if formulation.average_cost:
             # a discounted optimum near γ = 1 is average-optimal (Blackwell) or close to it: a
             # start from which Howard's mean-payoff steps are few
-            _, _, it0 = _policy_iteration(indptr, indices, q, 1.0 - 1e-6, 1e-14, max_iter, succ)
+            _policy_iteration(indptr, indices, q, 1.0 - 1e-6, 1e-14, max_iter, succ)
         g1 = formulation.gamma if formulation.discounted else 1.0
         v, gain, iterations = _policy_iteration(indptr, indices, q, g1, 1e-14, max_iter, succ)
         if iterations < 0:
