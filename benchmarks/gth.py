@@ -7,7 +7,7 @@ max |x − 1| of each method (dense GTH only up to 2500 unknowns, as it was used
 first-exit solve end to end (`lmdp.solve`, GTH first now) against the pivoted-LU z route it
 had before (`lmdp._fe_z`), on zero costs, where v* = 0.
 
-    python benchmarks/gth.py [--quick]
+    python benchmarks/gth.py [--quick] [--parts linear first_exit near_one]
 """
 
 from __future__ import annotations
@@ -125,10 +125,73 @@ def solve_rows(cases):
     return rows
 
 
+def random_graph(n, deg, seed):
+    rng = np.random.default_rng(seed)
+    rows = np.concatenate([np.repeat(np.arange(n), deg), np.arange(n), np.arange(n)])
+    cols = np.concatenate([rng.integers(0, n, n * deg), (np.arange(n) + 1) % n, np.arange(n)])
+    P = sp.csr_matrix((rng.uniform(.05, 1, rows.size), (rows, cols)), shape=(n, n))
+    P.sum_duplicates()
+    return sp.csr_matrix(sp.diags(1 / np.asarray(P.sum(1)).ravel()) @ P)
+
+
+def near_one_rows(quick):
+    """IHD near γ = 1 (docs/MATH.md §2a–2b): the optimum on a random graph against the
+    average-cost optimum ((1 − γ)J → c*), the passive policy's evaluation on an expander beyond
+    GTH's caps (v = 2.5/(1 − γ) exactly), and the NMDP infimum on a line (closed form)."""
+    from nmdp_torch.exact import nmdp
+    from nmdp_torch.exact.evaluation import evaluate_policy
+    rows = []
+    n, gamma = 2500, 1 - 1e-10
+    P = random_graph(n, 4, 0)
+    q = np.random.default_rng(5).uniform(0, 5, n)
+    ih = lmdp.solve(make_problem(P, q, np.ones(n) / n, np.zeros(n, bool)).validate("ih"), "ih")
+    sol, t = timed(lambda: lmdp.solve(make_problem(P, q, np.ones(n) / n, np.zeros(n, bool)).validate("ihd", gamma),
+                                      "ihd", gamma))
+    rows.append({"case": f"optimum, random graph {n}, γ = 1 − 1e-10", "method": sol.method, "s": t,
+                 "error": abs(sol.objective * (1 - gamma) - ih.rho), "what": "|(1 − γ)J − c*|"})
+    n, gamma = 2600, 1 - 1e-10
+    ring = sp.csr_matrix(sp.diags(np.full(n, .3)) + sp.diags(np.random.default_rng(0).uniform(.2, 1, n - 1), 1)
+                         + sp.diags(np.random.default_rng(1).uniform(.2, 1, n - 1), -1))
+    ring = ring + sp.csr_matrix(([.5, .5], ([0, n - 1], [n - 1, 0])), shape=(n, n))
+    ring = sp.csr_matrix(sp.diags(1 / np.asarray(ring.sum(1)).ravel()) @ ring)
+    prob = make_problem(ring, np.full(n, 2.5), np.ones(n) / n, np.zeros(n, bool)).validate("ihd", gamma)
+    sol, t = timed(lambda: lmdp.solve(prob, "ihd", gamma))
+    rows.append({"case": f"optimum, ring {n}, equal costs, γ = 1 − 1e-10", "method": sol.method, "s": t,
+                 "error": float(np.max(np.abs(sol.v.numpy() * (1 - gamma) / 2.5 - 1))),
+                 "what": "max |v(1 − γ)/2.5 − 1|"})
+    for n in ([2000] if quick else [8000]):
+        P = random_graph(n, 4, 0)
+        for gamma in (1 - 1e-8, 1 - 1e-10):
+            prob = make_problem(P, np.full(n, 2.5), np.ones(n) / n, np.zeros(n, bool)).validate("ihd", gamma)
+            ev, t = timed(lambda: evaluate_policy(prob, prob.log_p0, "ihd", gamma))
+            err = float(np.max(np.abs(ev.v.numpy() * (1 - gamma) / 2.5 - 1)))
+            rows.append({"case": f"passive evaluation, expander {n}, γ = 1 − {1 - gamma:.0e}", "method": ev.method,
+                         "s": t, "error": err, "what": "max |v(1 − γ)/2.5 − 1|"})
+    n = 1000 if quick else 1_000_000
+    i = np.arange(n)
+    P = sp.csr_matrix((np.full(2 * n, .5), (np.repeat(i, 2), np.stack([np.maximum(i - 1, 0),
+                                                                         np.minimum(i + 1, n - 1)], 1).ravel())),
+                      shape=(n, n))
+    q, m, gamma = np.ones(n), n // 2, 1 - 1e-9
+    q[m] = 0.0
+    prob = make_problem(P, q, np.ones(n) / n, np.zeros(n, bool), cost_type="nmdp").validate("ihd", gamma)
+    out, t = timed(lambda: nmdp.solve(prob, "ihd", gamma))
+    d = np.abs(i - m).astype(float)
+    ref = np.where(d == 0, 1 / (1 - gamma ** 2),
+                   -np.expm1((d - 1) * np.log1p(-(1 - gamma))) / (1 - gamma) + gamma ** d / (1 - gamma ** 2))
+    rows.append({"case": f"NMDP infimum, line {n}, γ = 1 − 1e-9", "method": f"policy iteration ({out.iterations} it.)",
+                 "s": t, "error": float(np.max(np.abs(out.v.numpy() / ref - 1))), "what": "max |v/v_closed − 1|"})
+    for r in rows:
+        print(table([r], list(r)), flush=True)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the small cases only")
     ap.add_argument("--name", default="gth")
+    ap.add_argument("--parts", nargs="+", default=["linear", "first_exit", "near_one"],
+                    choices=["linear", "first_exit", "near_one"])
     args = ap.parse_args()
     linear = [("ring", 500, 1e-12), ("ring", 2500, 1e-12), ("grid", 50, 1e-12), ("expander", 1000, 1e-12),
               ("expander", 2500, 1e-12)]
@@ -136,13 +199,13 @@ def main():
     if not args.quick:
         linear += [("ring", 20000, 1e-12), ("grid", 150, 1e-12), ("grid", 300, 1e-12)]
         fe += [("ring", 20000), ("grid", 150), ("grid", 300)]
-    a = linear_rows(linear)
-    b = solve_rows(fe)
-    print()
-    print(table(a, list(a[0])))
-    print()
-    print(table(b, list(b[0])))
-    print("wrote", write_results(args.name, {"linear": a, "first_exit": b}))
+    parts = {"linear": lambda: linear_rows(linear), "first_exit": lambda: solve_rows(fe),
+             "near_one": lambda: near_one_rows(args.quick)}
+    out = {name: parts[name]() for name in args.parts}
+    for rows in out.values():
+        print()
+        print(table(rows, list(rows[0])))
+    print("wrote", write_results(args.name, out))
 
 
 if __name__ == "__main__":

@@ -51,8 +51,8 @@ class Solution:
     iterations: int           # Newton (soft policy iteration) steps taken
     method: str
     rho: float | None = None  # IH: c*
-    by_step: bool = False     # IHD: v is a Newton iterate (an exact policy evaluation) judged by its step,
-                              # not by the residual, which bounds its error only to residual/(1 − γ)
+    by_step: bool = False     # IHD: v is a Newton iterate (an exact policy evaluation) whose step settled
+                              # within tol, not judged by the residual, which bounds its error only by r/(1 − γ)
 
 
 def gbar(formulation: Formulation | str, gamma: float | None = None) -> float:
@@ -157,7 +157,10 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
         starts = {"fe": [lambda: _fe_z(problem)], "ih": [lambda: _ih_z(problem)],
                   "ihd": [lambda: (problem.q.clone(), "newton")]}[formulation.name]
         if formulation.discounted and best is not None and bool(torch.isfinite(best.v).all()):
-            starts.insert(0, lambda: (best.v.clone(), "sweep"))   # close already: Newton certifies it
+            # the sweeps' v, when Newton from q does not settle (γ = 1 − 1e-10 on a 2500-state
+            # random graph); second, since it can also be far off (100 % on a 2600-state ring)
+            swept = best.v.clone()
+            starts.append(lambda: (swept.clone(), "sweep"))
     else:   # no sparse LU at this size: Newton (AMG / Krylov solves) from the best iterate so far
         starts = [lambda: (best.v.clone(), "sweep")] if best is not None else []
     starts.append(lambda: (_passive_value(problem, formulation, gamma), "passive"))
@@ -237,6 +240,9 @@ def _sweep(problem, formulation, gamma, tol) -> "Solution":
 
 
 ACCEPT = 1e-9                 # verified: max|Bellman residual| ≤ ACCEPT · max(1, max|v|)
+NEWTON_STEP_ACCEPT = 1e-8     # IHD: a Newton iterate certified by its step, ≤ this · max(1, max|v|) (at
+                              # γ = 1 − 1e-12 the steps jitter at ~2e-9: the rounded tilt; a start whose
+                              # steps stay large is not certified: 3 % off c* on an 8000-state graph)
 VALUE_ITERATION_MAX_N = 200_000
 
 
@@ -771,7 +777,7 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
             # Newton's own step bounds the error of the iterate it started from, so progress is
             # the step, and the iterate after the smallest step is kept
             if step <= tol * scale:
-                best = (res, v, rho)
+                best, best_step = (res, v, rho), step
                 break
             if step < best_step:
                 best, best_step, stalled = (res, v, rho), step, 0
@@ -793,7 +799,7 @@ def _newton(problem, formulation, gamma, v, tol, max_newton, method) -> Solution
         objective = float(problem.mu0 @ v)
     method = method if it == 0 else f"{method}+newton" if method != "newton" else "newton"
     return Solution(v=v, tilt=g * v, objective=objective, log_pi=log_pi, residual=res,
-                    iterations=it, method=method, rho=rho, by_step=formulation.discounted and it > 0)
+                    iterations=it, method=method, rho=rho, by_step=formulation.discounted and best_step <= NEWTON_STEP_ACCEPT * max(1.0, float(v.abs().max())))
 
 
 def solve_by_iteration(problem: TabularProblem, formulation: Formulation | str, gamma: float | None = None, *,
