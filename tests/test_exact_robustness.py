@@ -10,6 +10,7 @@ on random and nearly trapped policies.
 from __future__ import annotations
 
 import math
+import time
 
 import mpmath
 import numpy as np
@@ -17,7 +18,9 @@ import pytest
 import scipy.sparse as sp
 import torch
 
+from nmdp_torch.errors import ProblemError
 from nmdp_torch.exact import lmdp
+from nmdp_torch.exact import lmdp as exact_lmdp
 from nmdp_torch.exact.evaluation import escape_probability, evaluate_policy
 from nmdp_torch.problems.tabular import make_problem
 
@@ -279,3 +282,38 @@ def test_sweeps_agree_with_the_direct_solver_on_a_four_room_grid():
         assert a.method.startswith("sweep"), a.method
         assert a.objective == pytest.approx(b.objective, rel=1e-10)
         assert torch.allclose(a.v - a.v.mean(), b.v - b.v.mean(), atol=1e-8 * float(b.v.abs().max()))
+
+
+def test_an_average_cost_solve_refuses_two_closed_classes_at_once():
+    # the grid above built with Φ's plain differences: its two end cells absorb (the far cells
+    # round to 0), a valid chain with no single average cost; solve() ran value iteration for minutes
+    n = 301
+    P = sp.diags([np.full(n - 1, 0.5), np.full(n - 1, 0.5)], [-1, 1]).tolil()
+    P[0, :] = 0
+    P[0, 0] = 1.0
+    P[n - 1, :] = 0
+    P[n - 1, n - 1] = 1.0
+    prob = make_problem(P.tocsr(), np.linspace(0, 1, n), np.full(n, 1.0 / n), np.zeros(n, dtype=bool))
+    t0 = time.perf_counter()
+    with pytest.raises(ProblemError, match="2 closed classes"):
+        exact_lmdp.solve(prob, "ih")
+    assert time.perf_counter() - t0 < 5
+
+
+def test_a_first_exit_solve_refuses_a_state_that_cannot_reach_a_terminal_by_name():
+    # solve() called directly (not through validate) ran value iteration and ended with "the policy
+    # never exits from state 2, whose cost is not positive" on q = 1 everywhere
+    n = 200
+    P = sp.diags([np.full(n - 1, 0.5), np.full(n - 1, 0.5)], [-1, 1]).tolil()
+    P[0, :] = 0
+    P[0, 0] = 1.0
+    P[n - 1, :] = 0
+    P[n - 1, n - 2] = 1.0
+    P[150, 149] = 0.0
+    P[150, 151] = 1.0          # 150..199 never come back below 150
+    prob = make_problem(P.tocsr(), np.ones(n), np.full(n, 1.0 / n), np.arange(n) == 0)
+    t0 = time.perf_counter()
+    with pytest.raises(ProblemError, match=r"terminal\[150\]: no terminal state is reachable"):
+        exact_lmdp.solve(prob, "fe")
+    assert time.perf_counter() - t0 < 5
+    assert exact_lmdp.solve(prob, "ihd", 0.99).objective == pytest.approx(100.0)

@@ -118,6 +118,14 @@ def solve(problem: TabularProblem, formulation: Formulation | str, gamma: float 
         raise ValueError(f"formulation {formulation} has no LMDP solve here (fe, ihd, ih)")
     if method not in ("auto", "direct", "sweep"):
         raise ValueError(f"unknown method {method!r} (auto, direct, sweep)")
+    # problems the formulation cannot pose, refused by name before any route is tried (every route
+    # fails on them, and value iteration took minutes to say so): two closed classes under P0 for
+    # average cost (they stay two under every tilt: no single c*), a state that cannot reach a
+    # terminal, or an optimum of -inf, for first exit
+    if formulation.average_cost:
+        problem._validate_unichain()
+    if formulation.first_exit:
+        problem._validate_first_exit()
     best, failures = None, []
     if formulation.first_exit and method != "sweep":
         with np.errstate(all="ignore"):
