@@ -256,8 +256,24 @@ def _bad_tensor(obj: Any, where: str) -> str | None:
 
 
 def write_json(path: str, obj: Any) -> None:
-    data = json.dumps(obj, indent=2, sort_keys=True, default=_jsonable).encode() + b"\n"
+    """Strict JSON (RFC 8259 has no inf or NaN: Python's ``Infinity`` breaks jq and JavaScript
+    readers): a non-finite number is written as null, e.g. a certificate's bias when no path exited."""
+    data = json.dumps(_strict(obj), indent=2, sort_keys=True, allow_nan=False).encode() + b"\n"
     _writing(path, lambda: atomic_write(path, lambda f: f.write(data)))
+
+
+def _strict(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _strict(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_strict(v) for v in x]
+    if isinstance(x, (str, bool, int)) or x is None:
+        return x
+    if not isinstance(x, float):
+        x = _jsonable(x)
+        if not isinstance(x, float):
+            return _strict(x) if isinstance(x, (list, dict)) else x
+    return x if math.isfinite(x) else None
 
 
 def _jsonable(x: Any) -> Any:

@@ -394,3 +394,20 @@ def test_an_override_hydra_cannot_parse_is_named_with_how_to_quote_it(override, 
     key, value = override.split("=")
     assert err.startswith(f"error: cannot parse the override '{override}' (") and "\n" not in err
     assert err.endswith(f"""quote a value with special characters, e.g. '{key}="{value}"'""")
+
+
+def test_metrics_json_is_strict_json_with_non_finite_numbers_as_null(tmp_path):
+    # a first-exit certificate with no exited path has bias inf; Python wrote it as Infinity
+    import json
+    import math
+
+    import torch
+
+    from nmdp_torch.checkpoint import write_json
+    path = str(tmp_path / "metrics.json")
+    write_json(path, {"bias": math.inf, "nan": float("nan"), "t": torch.tensor([1.0, math.inf]),
+                      "s": torch.tensor(2.5), "nested": [{"x": -math.inf}], "ok": 3, "name": "a"})
+    text = open(path).read()
+    assert "Infinity" not in text and "NaN" not in text
+    got = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict constant {c}"))
+    assert got == {"bias": None, "nan": None, "t": [1.0, None], "s": 2.5, "nested": [{"x": None}], "ok": 3, "name": "a"}
