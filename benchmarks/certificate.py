@@ -14,6 +14,10 @@
   discretisation, bilinearly interpolated), the passive dynamics, and (``--checkpoint``) a
   trained policy; Ĵ* ± se from the ``cells`` evaluation rollouts against the discretised
   J* = 18.693 (Δω = 0.1); the trained policy at 512, 2048 and 8192 rollouts.
+* ``cartpole`` (needs ``--cartpole-checkpoint``, any ``problem=cartpole_lmdp`` checkpoint, e.g. the
+  IHD run that balances): cart-pole first exit into the upright set, where no discretisation is
+  feasible. Any policy with P0's support is a proposal, so the trained tilt scaled by λ
+  (``--lambdas``) certifies the FE optimum; Ĵ* ± se, ESS, exit fraction and J of each.
 * ``grid_check`` (needs ``--checkpoint``): the trained tilt on the Δω = 0.2 discretisation, a table
   with exact J*, certified from 512 … 32 768 tabular rollouts (no candidates involved).
 
@@ -180,6 +184,52 @@ def pendulum_part(num: int, checkpoint: str | None, lambdas=(1.0, 0.9, 0.7, 0.5,
     return rows
 
 
+class ScaledTilt(torch.nn.Module):
+    """f = λ f_θ of a trained tilted policy (the proposal family of the cart-pole part)."""
+
+    def __init__(self, policy, lam: float):
+        super().__init__()
+        self.policy, self.lam = policy, lam
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        return self.lam * self.policy.f(states)
+
+
+def cartpole_part(checkpoint: str, num: int, lambdas=(1.0, 1.5, 2.0), candidates: int = 128) -> list[dict]:
+    """Ĵ* of cart-pole first exit from the rollouts of a trained cart-pole tilt scaled by λ."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+    from nmdp_torch import config
+    from nmdp_torch.checkpoint import load_checkpoint
+    from nmdp_torch.policies import TiltedPolicy
+    from nmdp_torch.trainers import build_trainer
+    from nmdp_torch.trainers.candidates import monte_carlo_objective
+    ckpt = load_checkpoint(checkpoint)
+    trained = build_trainer(OmegaConf.create(ckpt["config"]), tempfile.mkdtemp())
+    trained.restore(ckpt)
+    config.register()
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
+    with initialize_config_dir(config_dir=root, version_base=None):
+        cfg = compose("train", overrides=["problem=cartpole_lmdp", "formulation=fe", "progress=false"])
+    problem = build_trainer(cfg, tempfile.mkdtemp()).problem
+    label0 = f"{trained.cfg.problem.name} {trained.formulation.name}, it {trained.iteration}"
+    rows = []
+    for lam in [0.0, *lambdas]:
+        t0 = time.perf_counter()
+        policy = TiltedPolicy(ScaledTilt(trained.policy, lam) if lam else ZeroTilt())
+        n = num if lam else max(64, num // 4)
+        mc = monte_carlo_objective(problem, policy, "fe", None, n, candidates, 32, generator(0, "eval", "cartpole", str(lam), n),
+                                   scheme="cells")
+        c = mc["certificate"]
+        rows.append({"policy": f"{lam} × f ({label0})" if lam else "passive", "rollouts": n,
+                     "estimate": c["optimum_estimate"], "se": c["optimum_estimate_se"], "J": mc["objective"],
+                     "J_se": mc["stderr"], "gap_est": c["estimated_gap"], "ess": c["certificate"]["ess"],
+                     "reliable": c["certificate"].get("reliable"), "exit_fraction": mc["exit_fraction"],
+                     "seconds": time.perf_counter() - t0})
+        print(show(rows[-1:]), flush=True)
+    return rows
+
+
 def grid_check_part(checkpoint: str, Ns=(512, 2048, 8192, 32768)) -> list[dict]:
     """The trained tilt f_θ on the Δω = 0.2 discretisation (a table with exact J*): its exact J
     there and Ĵ* from N tabular rollouts, against Π*'s — the proposal's quality without candidates."""
@@ -210,11 +260,14 @@ def grid_check_part(checkpoint: str, Ns=(512, 2048, 8192, 32768)) -> list[dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--parts", nargs="+", default=["tabular", "bias", "pendulum"],
-                    choices=["tabular", "bias", "pendulum", "grid_check"])
+                    choices=["tabular", "bias", "pendulum", "grid_check", "cartpole"])
     ap.add_argument("--rollouts", type=int, default=10000, help="tabular part: paths per problem and policy")
     ap.add_argument("--reps", type=int, default=200, help="bias part: repetitions per N")
     ap.add_argument("--pendulum-rollouts", type=int, default=512)
     ap.add_argument("--checkpoint", default=None, help="a problem=pendulum_lmdp formulation=fe checkpoint")
+    ap.add_argument("--cartpole-checkpoint", default=None, help="a problem=cartpole_lmdp checkpoint (IHD or FE)")
+    ap.add_argument("--cartpole-rollouts", type=int, default=256)
+    ap.add_argument("--lambdas", nargs="+", type=float, default=[1.0, 1.5, 2.0], help="cartpole part: f = λ f_θ")
     ap.add_argument("--name", default="certificate")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -229,7 +282,11 @@ def main() -> None:
         if not args.checkpoint:
             sys.exit("--parts grid_check needs --checkpoint")
         out["grid_check"] = grid_check_part(args.checkpoint)
-    for part in ("tabular", "bias", "pendulum", "grid_check"):
+    if "cartpole" in args.parts:
+        if not args.cartpole_checkpoint:
+            sys.exit("--parts cartpole needs --cartpole-checkpoint")
+        out["cartpole"] = cartpole_part(args.cartpole_checkpoint, args.cartpole_rollouts, args.lambdas)
+    for part in ("tabular", "bias", "pendulum", "grid_check", "cartpole"):
         if part in out:
             print(f"\n{part}\n" + show(out[part]))
     print("wrote", write_results(args.name, out))

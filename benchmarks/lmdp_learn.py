@@ -113,7 +113,9 @@ def run_seed(task: str, seed: int, iterations: int, overrides, eval_rollouts: in
     passive = evaluate(trainer, Passive(), eval_rollouts, 10_000 + seed, eval_horizon)
     return {"seed": seed, "iterations_done": len(curve), "error": error, "train_s": train_s,
             "trainer_objective": None if metrics is None else {k: metrics.get(k) for k in
-                                                               ("objective", "objective_stderr")},
+                                                               ("objective", "objective_stderr", "optimum_estimate",
+                                                               "optimum_estimate_se", "estimated_gap",
+                                                               "estimated_gap_se", "certificate")},
             "trained": trained, "passive": passive, "curve": curve}
 
 

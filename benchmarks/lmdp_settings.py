@@ -12,6 +12,7 @@ balancing (the tilt cannot cancel the noise for free), so this is evidence, not 
     python benchmarks/lmdp_settings.py --tasks acrobot --sigma0 0.2 0.4
     python benchmarks/lmdp_settings.py --diffusion          # one passive step's velocity spread per task
     python benchmarks/lmdp_settings.py --integration        # acrobot: from which speed each integrator diverges
+    python benchmarks/lmdp_settings.py --balance            # the exact price of balancing upright (exact/balance.py)
 
 Rows are merged into benchmarks/results/lmdp_settings.json by (task, σ0), so explored settings stay
 beside the shipped ones.
@@ -56,6 +57,31 @@ def deterministic_limit(task: str, sigma0: float, seconds: float, starts: int, s
             "J_swing": float(ref["J_star"]), "J_stay_down": down, "swing_pays": float(ref["J_star"]) < down,
             "final_qpos": [round(float(v), 4) for v in qpos[0, -1]], "max_abs_u": float(u.abs().max()),
             "distinct_optima": ref.get("distinct_optima"), "wall_s": time.perf_counter() - t0}
+
+
+BALANCE = [  # (task, state cost, σ0, dt, upright qpos)
+    ("cartpole", "cartpole_q", 1.5, None, [0.0, 3.141592653589793]),
+    ("cartpole", "cartpole_q_light", 1.5, None, [0.0, 3.141592653589793]),
+    ("acrobot", "acrobot_q", 0.4, 0.01, [3.141592653589793, 0.0]),
+]
+
+
+def balance_rows() -> list[dict]:
+    """Per task: the exact average cost per step of holding it upright (the LMDP linearised there,
+    exact/balance.py), its KL floor (Σ log|λ| of the unstable modes) and q hanging at rest, the
+    price the deterministic limit above cannot see (docs/mujoco_lmdp.md)."""
+    from nmdp_torch.exact.balance import balance_rate
+    rows = []
+    for task, cost, sigma0, dt, up in BALANCE:
+        q = getattr(lmdp_tasks, cost)
+        r = balance_rate(load_mjcf(task), q, up, sigma0, dt=dt)
+        nq = len(up)
+        hang = float(q(torch.zeros(1, nq, dtype=torch.float64), torch.zeros(1, nq, dtype=torch.float64))[0])
+        rows.append({"task": task, "q": cost, "sigma0": sigma0, "rho_balance_per_step": round(r.rho, 5),
+                     "kl_floor_per_step": round(r.kl_floor, 5), "q_upright": round(r.q_bar, 6),
+                     "q_hanging_per_step": round(hang, 5), "balance_over_hanging": round(r.rho / hang, 4),
+                     "riccati_residual": r.residual})
+    return rows
 
 
 def passive_diffusion(task: str, sigma0: float = 1.0, draws: int = 20000) -> dict:
@@ -108,8 +134,14 @@ def main(argv=None) -> None:
     ap.add_argument("--starts", type=int, default=8)
     ap.add_argument("--diffusion", action="store_true", help="only the passive one-step velocity spread per task")
     ap.add_argument("--integration", action="store_true", help="only the acrobot's divergence speeds per integrator")
+    ap.add_argument("--balance", action="store_true", help="only the exact price of balancing upright per task")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.balance:
+        rows = balance_rows()
+        print(table(rows, list(rows[0])))
+        print(write_results("lmdp_balance", {"rows": rows}))
+        return
     if args.integration:
         rows = integration_limits()
         print(table(rows, list(rows[0])))

@@ -21,10 +21,22 @@ def _upright_error(theta: torch.Tensor) -> torch.Tensor:
 
 
 def cartpole_q(qpos, qvel):
-    """0.1 (1 + cos θ) + 0.05 (1 − exp(−x²/2)) per step (dt = 0.02): 10 per second hanging down, 0
+    """0.4 (1 + cos θ) + 0.2 (1 − exp(−x²/2)) per step (dt = 0.02): 40 per second hanging down, 0
     upright over the origin. The cart term keeps it near the middle of its (unbounded) rail and is
     bounded: under P0 the cart's position is a noise-driven double integrator, and an unbounded
-    x² would give a wandering policy an unbounded, heavy-tailed cost."""
+    x² would give a wandering policy an unbounded, heavy-tailed cost.
+
+    The scale is what makes the optimum *balance*: holding the pole up against the noise costs
+    ~0.11 per step whatever q's scale (mostly KL, at least the pole's unstable exponent × dt = 0.079:
+    exact/balance.py), while swinging it over the top costs in proportion to q. At a quarter of this
+    q (:func:`cartpole_q_light`, the former task) the two cost about the same per step and the
+    learner swung the pole over the top; at this scale it balances (docs/mujoco_lmdp.md)."""
+    return 4.0 * cartpole_q_light(qpos, qvel)
+
+
+def cartpole_q_light(qpos, qvel):
+    """The former cart-pole cost, a quarter of :func:`cartpole_q`: 0.1 (1 + cos θ) + 0.05 (1 − exp(−x²/2))
+    per step, 10 per second hanging (its balance and its swing over the top cost about the same)."""
     x, theta = qpos[..., 0], qpos[..., 1]
     return 0.1 * (1 + torch.cos(theta)) + 0.05 * (1 - torch.exp(-0.5 * x ** 2))
 
