@@ -75,7 +75,9 @@ def test_shipped_cartpole_balances_for_less_than_it_costs_to_hang_or_swing_over(
 def test_acrobot_upright_costs_a_tenth_of_its_folded_pose():
     # the learner's plateau (lower link balanced on the hanging upper one) pays q = 1 per step in
     # state cost alone; holding both links up costs ~0.10 (docs/mujoco_lmdp.md): a local optimum
-    up = balance_rate(load_mjcf("acrobot"), lmdp_tasks.acrobot_q, [math.pi, 0.0], 0.4, dt=0.01)
+    model = load_mjcf("acrobot")
+    up = balance_rate(model, lmdp_tasks.acrobot_q, [math.pi, 0.0], 0.4, dt=0.01)
+    assert model.opt.timestep == 0.02          # the caller's model is left as it was
     fold_q = float(lmdp_tasks.acrobot_q(*_state([0.0, math.pi])))
     assert fold_q == pytest.approx(1.0)
     assert up.kl_floor < up.rho < 0.15 * fold_q

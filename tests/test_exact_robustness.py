@@ -20,7 +20,6 @@ import torch
 
 from nmdp_torch.errors import ProblemError
 from nmdp_torch.exact import lmdp
-from nmdp_torch.exact import lmdp as exact_lmdp
 from nmdp_torch.exact.evaluation import escape_probability, evaluate_policy
 from nmdp_torch.problems.tabular import make_problem
 
@@ -284,19 +283,25 @@ def test_sweeps_agree_with_the_direct_solver_on_a_four_room_grid():
         assert torch.allclose(a.v - a.v.mean(), b.v - b.v.mean(), atol=1e-8 * float(b.v.abs().max()))
 
 
-def test_an_average_cost_solve_refuses_two_closed_classes_at_once():
-    # the grid above built with Φ's plain differences: its two end cells absorb (the far cells
-    # round to 0), a valid chain with no single average cost; solve() ran value iteration for minutes
-    n = 301
+def _walk(n: int, ends: dict[int, int]) -> sp.lil_matrix:
+    """A ±1 random walk on 0..n−1 whose end rows go where ``ends`` says (row → its one successor)."""
     P = sp.diags([np.full(n - 1, 0.5), np.full(n - 1, 0.5)], [-1, 1]).tolil()
-    P[0, :] = 0
-    P[0, 0] = 1.0
-    P[n - 1, :] = 0
-    P[n - 1, n - 1] = 1.0
-    prob = make_problem(P.tocsr(), np.linspace(0, 1, n), np.full(n, 1.0 / n), np.zeros(n, dtype=bool))
+    for row, to in ends.items():
+        P[row, :] = 0
+        P[row, to] = 1.0
+    return P
+
+
+def test_an_average_cost_solve_refuses_two_closed_classes_at_once():
+    # a discretised Gaussian chain built with Φ's plain differences had this shape (its end cells'
+    # far mass rounded to 0, so both ends absorb): no single average cost, and solve() ran value
+    # iteration for minutes before it said so (tests/test_balance_rate.py builds it from the tails)
+    n = 301
+    prob = make_problem(_walk(n, {0: 0, n - 1: n - 1}).tocsr(), np.linspace(0, 1, n), np.full(n, 1.0 / n),
+                        np.zeros(n, dtype=bool))
     t0 = time.perf_counter()
     with pytest.raises(ProblemError, match="2 closed classes"):
-        exact_lmdp.solve(prob, "ih")
+        lmdp.solve(prob, "ih")
     assert time.perf_counter() - t0 < 5
 
 
@@ -304,16 +309,10 @@ def test_a_first_exit_solve_refuses_a_state_that_cannot_reach_a_terminal_by_name
     # solve() called directly (not through validate) ran value iteration and ended with "the policy
     # never exits from state 2, whose cost is not positive" on q = 1 everywhere
     n = 200
-    P = sp.diags([np.full(n - 1, 0.5), np.full(n - 1, 0.5)], [-1, 1]).tolil()
-    P[0, :] = 0
-    P[0, 0] = 1.0
-    P[n - 1, :] = 0
-    P[n - 1, n - 2] = 1.0
-    P[150, 149] = 0.0
-    P[150, 151] = 1.0          # 150..199 never come back below 150
+    P = _walk(n, {0: 0, n - 1: n - 2, 150: 151})       # 150..199 never come back below 150
     prob = make_problem(P.tocsr(), np.ones(n), np.full(n, 1.0 / n), np.arange(n) == 0)
     t0 = time.perf_counter()
     with pytest.raises(ProblemError, match=r"terminal\[150\]: no terminal state is reachable"):
-        exact_lmdp.solve(prob, "fe")
+        lmdp.solve(prob, "fe")
     assert time.perf_counter() - t0 < 5
-    assert exact_lmdp.solve(prob, "ihd", 0.99).objective == pytest.approx(100.0)
+    assert lmdp.solve(prob, "ihd", 0.99).objective == pytest.approx(100.0)

@@ -81,36 +81,34 @@ def gaussian_lmdp_rate(A: np.ndarray, B: np.ndarray, Q: np.ndarray, W: np.ndarra
                        residual=residual)
 
 
-def state_cost_hessian(q, qpos, nv: int, h: float = 1e-4) -> tuple[float, np.ndarray]:
+def state_cost_hessian(q, qpos, nv: int) -> tuple[float, np.ndarray]:
     """q̄ and the Hessian Q (2nv, 2nv) of a state cost q(qpos, qvel) (torch, per step) at (qpos, 0),
-    by central differences in float64."""
+    by autograd in float64."""
     import torch
-    x0 = np.concatenate([np.asarray(qpos, dtype=np.float64), np.zeros(nv)])
-    n = x0.size
+    x0 = torch.cat([torch.as_tensor(np.asarray(qpos, dtype=np.float64)), torch.zeros(nv, dtype=torch.float64)])
 
     def f(x):
-        t = torch.as_tensor(np.asarray(x), dtype=torch.float64)
-        return float(q(t[:nv].unsqueeze(0), t[nv:].unsqueeze(0))[0])
+        return q(x[:nv].unsqueeze(0), x[nv:].unsqueeze(0))[0]
 
-    H = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i, n):
-            e_i, e_j = np.eye(n)[i] * h, np.eye(n)[j] * h
-            H[i, j] = H[j, i] = (f(x0 + e_i + e_j) - f(x0 + e_i - e_j) - f(x0 - e_i + e_j) + f(x0 - e_i - e_j)) / (4 * h * h)
-    return f(x0), H
+    H = torch.autograd.functional.hessian(f, x0)
+    return float(f(x0)), H.detach().numpy().astype(np.float64)
 
 
 def balance_rate(model, q, qpos, sigma0, dt: float | None = None) -> BalanceRate:
     """The exact average cost per step of balancing a MuJoCo LMDP at the equilibrium (qpos, 0),
     to second order in the state cost: P0 is one step under zero command with actuator noise
     ε ~ N(0, σ0²/dt) per actuator, q(qpos, qvel) the task's state cost per step."""
-    if dt is not None:
-        model.opt.timestep = float(dt)
-    dt = float(model.opt.timestep)
     s = np.broadcast_to(np.asarray(sigma0, dtype=np.float64), (model.nu,))
     if not (np.isfinite(s).all() and (s > 0).all()):
         raise UserError(f"balance rate: sigma0 must be positive, got {sigma0}")
-    A, B = linearise(model, qpos)
+    saved = float(model.opt.timestep)
+    try:                               # the caller's model is left as it was
+        if dt is not None:
+            model.opt.timestep = float(dt)
+        dt = float(model.opt.timestep)
+        A, B = linearise(model, qpos)
+    finally:
+        model.opt.timestep = saved
     q_bar, Q = state_cost_hessian(q, qpos, model.nv)
     return gaussian_lmdp_rate(A, B, Q, np.diag(s ** 2 / dt), q_bar)
 
