@@ -341,3 +341,25 @@ def test_cells_scheme_samples_the_exact_tilt_and_charges_its_kl(pend, M):
     z = (flat.states[:, 1, 1] - mean0) / s
     assert abs(float(z.mean())) < 4 / math.sqrt(n) and abs(float(z.std()) - 1) < 4 / math.sqrt(2 * n)
     assert float(flat.kl.abs().max()) < 1e-12
+
+
+def test_init_policy_starts_a_first_exit_run_from_another_runs_tilt(cli, tmp_path):
+    # an IHD run's f_θ as the first-exit start (cart-pole FE: P0 almost never exits, so the FE
+    # gradient from f = 0 has no signal; docs/mujoco_lmdp.md); a misfit says so in one line
+    ihd = [a for a in TINY if a != "formulation=fe"] + ["formulation=ihd"]
+    a = cli("train.py", *ihd, "algo.iterations=2", "hydra.run.dir=ihd")
+    assert a.returncode == 0, a.stderr
+    ckpt = tmp_path / "ihd" / "checkpoint.pt"
+    from conftest import compose
+    from nmdp_torch.checkpoint import load_checkpoint
+    from nmdp_torch.trainers import build_trainer
+    trainer = build_trainer(compose(*TINY, "algo.iterations=1", f"algo.init_policy={ckpt}"), str(tmp_path / "fe"))
+    saved = load_checkpoint(str(ckpt))["state"]["policy"]
+    assert all(torch.equal(trainer.policy.state_dict()[k], v) for k, v in saved.items())
+    fresh = build_trainer(compose(*TINY, "algo.iterations=1"), str(tmp_path / "fresh"))
+    assert not all(torch.equal(fresh.policy.state_dict()[k], v) for k, v in saved.items())
+    bad = cli("train.py", *TINY, "policy.hidden=[8]", f"algo.init_policy={ckpt}", "hydra.run.dir=bad")
+    assert bad.returncode != 0 and "algo.init_policy" in bad.stderr and "policy config" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    missing = cli("train.py", *TINY, f"algo.init_policy={tmp_path / 'nope.pt'}", "hydra.run.dir=missing")
+    assert missing.returncode != 0 and "checkpoint not found" in missing.stderr

@@ -225,6 +225,8 @@ class CandidateActorCriticConfig:
     critic_warm_formulations: List[str] = field(default_factory=lambda: ["ihd", "fe", "ih"])  # ... for these only
     chunk: int = 4096              # candidates per network pass in the gradient and critic values
                                    # (bounded activations: cache-friendly, less memory; same result)
+    init_policy: Optional[str] = None  # a checkpoint (or run folder) whose f_θ starts this run, e.g. an
+                                   # IHD run's for first exit; same policy config; null: a fresh network
 
 
 SCHEMAS = {

@@ -30,6 +30,7 @@ import torch
 from .. import distributed
 from ..config import value
 from ..critics import CriticBatch, build_continuous_critic
+from ..checkpoint import load_checkpoint
 from ..errors import ConfigError
 from ..formulation import Formulation
 from ..logger import say
@@ -100,6 +101,8 @@ class CandidateActorCriticTrainer(Trainer):
                           if hasattr(self.problem, "discretise") else None)
         torch.manual_seed(cfg.seed)                               # network initialisations
         self.policy = build_continuous_policy(cfg.policy, self.problem)
+        if a.get("init_policy"):
+            self.load_initial_policy(str(a.init_policy))
         self.params = list(self.policy.parameters())
         self.critic = build_continuous_critic(cfg.critic, self.problem, f, cfg.seed)
         # float32 networks (f_θ, the TD critic); the softmax, KL, returns and Theorem 8's
@@ -178,6 +181,23 @@ class CandidateActorCriticTrainer(Trainer):
         if f.first_exit:
             self.truncation.update(info["exit_fraction"])
         return info
+
+    def load_initial_policy(self, path: str) -> None:
+        """f_θ from another run's checkpoint (``algo.init_policy``): a start that already acts, e.g.
+        an IHD policy for first exit, whose rare exits under P0 leave the FE gradient almost no
+        signal (docs/mujoco_lmdp.md). A resumed run's own checkpoint overrides it."""
+        ckpt = load_checkpoint(path)
+        state = ckpt.get("state") if isinstance(ckpt.get("state"), dict) else None
+        weights = None if state is None else state.get("policy")
+        if not isinstance(weights, dict):
+            raise ConfigError(f"algo.init_policy={path}: the checkpoint holds no tilted policy "
+                              "(it was written by another trainer)")
+        try:
+            self.policy.load_state_dict(weights)
+        except (RuntimeError, KeyError, TypeError) as e:
+            first = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
+            raise ConfigError(f"algo.init_policy={path}: its policy does not fit this run's policy config "
+                              f"({first}); use the same policy.* settings") from None
 
     def trust_region(self, iteration: int) -> float | None:
         """The step's KL bound: ``max_kl`` shrinking to ``max_kl_final`` along a cosine."""
