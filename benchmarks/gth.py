@@ -26,6 +26,7 @@ from benchmarks._common import table, write_results                     # noqa: 
 from benchmarks.legacy.gth_dense import gth_factor, gth_solve          # noqa: E402
 from nmdp_torch.exact import lmdp                                       # noqa: E402
 from nmdp_torch.exact.gth import GTHFactors, gth_plan                   # noqa: E402
+from nmdp_torch.problems.random_graph import sparse_random_rates        # noqa: E402
 from nmdp_torch.problems.tabular import make_problem                    # noqa: E402
 
 
@@ -125,15 +126,6 @@ def solve_rows(cases):
     return rows
 
 
-def random_graph(n, deg, seed):
-    rng = np.random.default_rng(seed)
-    rows = np.concatenate([np.repeat(np.arange(n), deg), np.arange(n), np.arange(n)])
-    cols = np.concatenate([rng.integers(0, n, n * deg), (np.arange(n) + 1) % n, np.arange(n)])
-    P = sp.csr_matrix((rng.uniform(.05, 1, rows.size), (rows, cols)), shape=(n, n))
-    P.sum_duplicates()
-    return sp.csr_matrix(sp.diags(1 / np.asarray(P.sum(1)).ravel()) @ P)
-
-
 def near_one_rows(quick):
     """IHD near γ = 1 (docs/MATH.md §2a–2b): the optimum on a random graph against the
     average-cost optimum ((1 − γ)J → c*), the passive policy's evaluation on an expander beyond
@@ -142,7 +134,7 @@ def near_one_rows(quick):
     from nmdp_torch.exact.evaluation import evaluate_policy
     rows = []
     n, gamma = 2500, 1 - 1e-10
-    P = random_graph(n, 4, 0)
+    P = sparse_random_rates(n, 4, 0)
     q = np.random.default_rng(5).uniform(0, 5, n)
     ih = lmdp.solve(make_problem(P, q, np.ones(n) / n, np.zeros(n, bool)).validate("ih"), "ih")
     sol, t = timed(lambda: lmdp.solve(make_problem(P, q, np.ones(n) / n, np.zeros(n, bool)).validate("ihd", gamma),
@@ -160,7 +152,7 @@ def near_one_rows(quick):
                  "error": float(np.max(np.abs(sol.v.numpy() * (1 - gamma) / 2.5 - 1))),
                  "what": "max |v(1 − γ)/2.5 − 1|"})
     for n in ([2000] if quick else [8000]):
-        P = random_graph(n, 4, 0)
+        P = sparse_random_rates(n, 4, 0)
         for gamma in (1 - 1e-8, 1 - 1e-10):
             prob = make_problem(P, np.full(n, 2.5), np.ones(n) / n, np.zeros(n, bool)).validate("ihd", gamma)
             ev, t = timed(lambda: evaluate_policy(prob, prob.log_p0, "ihd", gamma))

@@ -21,6 +21,7 @@ import torch
 from nmdp_torch.exact import lmdp
 from nmdp_torch.exact.evaluation import NumericalError, evaluate_policy, kl_per_state
 from nmdp_torch.problems.lmdp_file import load_lmdp_file
+from nmdp_torch.problems.random_graph import sparse_random_rates
 from nmdp_torch.problems.tabular import make_problem
 
 DATA = os.path.join(os.path.dirname(__file__), "data", "fuzz_findings")
@@ -353,16 +354,6 @@ def test_fe_zero_costs_on_long_rings_of_random_rates_are_zero(n, low):
     assert float(sol.v.abs().max()) < 1e-12, sol.method
 
 
-def sparse_random_graph(n: int, deg: int, seed: int) -> sp.csr_matrix:
-    """deg random successors per state, a ring for irreducibility, self-loops; rates in (0.05, 1)."""
-    rng = np.random.default_rng(seed)
-    rows = np.concatenate([np.repeat(np.arange(n), deg), np.arange(n), np.arange(n)])
-    cols = np.concatenate([rng.integers(0, n, n * deg), (np.arange(n) + 1) % n, np.arange(n)])
-    P = sp.csr_matrix((rng.uniform(.05, 1, rows.size), (rows, cols)), shape=(n, n))
-    P.sum_duplicates()
-    return sp.csr_matrix(sp.diags(1 / np.asarray(P.sum(1)).ravel()) @ P)
-
-
 def test_ihd_near_gamma_one_is_not_accepted_on_a_residual_that_cannot_bound_its_error():
     """γ = 1 − 1e-10 on a 2500-state random graph, costs uniform in (0, 5): the sweeps' v had a
     residual of 0.003 (within 1e-9 × max|v| = 4.7) while its error can be residual/(1 − γ):
@@ -370,7 +361,7 @@ def test_ihd_near_gamma_one_is_not_accepted_on_a_residual_that_cannot_bound_its_
     evaluations certify v there. (1 − γ)v_γ = c* + (1 − γ)h* + O((1 − γ)²), so |J(1 − γ) − c*|
     is at most ~(1 − γ) max|h*| ≈ 2e-9 here."""
     n, gamma = 2500, 1 - 1e-10
-    P = sparse_random_graph(n, 4, 0)
+    P = sparse_random_rates(n, 4, 0)
     q = np.random.default_rng(5).uniform(0, 5, n)
     ih = lmdp.solve(make_problem(P, q, np.ones(n) / n, np.zeros(n, bool)).validate("ih"), "ih")
     sol = lmdp.solve(make_problem(P, q, np.ones(n) / n, np.zeros(n, bool)).validate("ihd", gamma), "ihd", gamma)
@@ -385,7 +376,7 @@ def test_ihd_evaluation_near_gamma_one_beyond_gth_splits_off_the_average_cost(mo
     v = ρ/(1 − γ) + h with (I − γΠ)h = c − ρ1 is accurate. Reference: the same evaluation by GTH."""
     from nmdp_torch.exact import gth
     n, gamma = 400, 1 - 1e-10
-    P = sparse_random_graph(n, 4, 1)
+    P = sparse_random_rates(n, 4, 1)
     rng = np.random.default_rng(2)
     prob = make_problem(P, rng.uniform(0, 5, n), rng.dirichlet(np.ones(n)), np.zeros(n, bool)).validate("ihd", gamma)
     lp = lmdp.tilted_log_pi(prob, torch.as_tensor(rng.normal(0, 3, n)))

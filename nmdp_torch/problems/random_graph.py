@@ -39,3 +39,16 @@ def random_graph(n: int = 100, degree: int = 4, *, seed: int = 0, num_terminal: 
     features = rng.standard_normal((n, num_features))
     return make_problem(P, q, mu0, terminal, cost_type=cost_type, features=features,
                         name=f"random_graph{n}")
+
+
+def sparse_random_rates(n: int, degree: int, seed: int) -> sp.csr_matrix:
+    """A passive chain P0 (CSR, rows sum to 1) with ``degree`` uniformly random successors per state,
+    a ring (x → x+1) for irreducibility and self-loops, rates uniform in (0.05, 1) before
+    normalising: an expander-like graph whose exact solves stress conditioning (IHD near γ = 1,
+    benchmarks/gth.py, tests/test_exact_fuzz_findings.py)."""
+    rng = np.random.default_rng(seed)
+    rows = np.concatenate([np.repeat(np.arange(n), degree), np.arange(n), np.arange(n)])
+    cols = np.concatenate([rng.integers(0, n, n * degree), (np.arange(n) + 1) % n, np.arange(n)])
+    P = sp.csr_matrix((rng.uniform(.05, 1, rows.size), (rows, cols)), shape=(n, n))
+    P.sum_duplicates()
+    return sp.csr_matrix(sp.diags(1 / np.asarray(P.sum(1)).ravel()) @ P)
