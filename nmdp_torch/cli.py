@@ -360,6 +360,9 @@ def run_train(cfg: DictConfig) -> dict:
                                 f"change it") from None
             _check_restored_finite(trainer, resume)
             trainer.resumed_from = resume
+        else:
+            trainer.start_fresh()                  # e.g. algo.init_policy: refused before the run starts
+            trainer.started_fresh = True
         if distributed.is_main():
             say(f"run dir: {run_dir}")
             if ckpt is not None:

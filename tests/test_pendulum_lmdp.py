@@ -354,6 +354,7 @@ def test_init_policy_starts_a_first_exit_run_from_another_runs_tilt(cli, tmp_pat
     from nmdp_torch.checkpoint import load_checkpoint
     from nmdp_torch.trainers import build_trainer
     trainer = build_trainer(compose(*TINY, "algo.iterations=1", f"algo.init_policy={ckpt}"), str(tmp_path / "fe"))
+    trainer.start_fresh()                  # what fit() does first in a run that restored no state
     saved = load_checkpoint(str(ckpt))["state"]["policy"]
     assert all(torch.equal(trainer.policy.state_dict()[k], v) for k, v in saved.items())
     fresh = build_trainer(compose(*TINY, "algo.iterations=1"), str(tmp_path / "fresh"))
@@ -361,5 +362,15 @@ def test_init_policy_starts_a_first_exit_run_from_another_runs_tilt(cli, tmp_pat
     bad = cli("train.py", *TINY, "policy.hidden=[8]", f"algo.init_policy={ckpt}", "hydra.run.dir=bad")
     assert bad.returncode != 0 and "algo.init_policy" in bad.stderr and "policy config" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "Unexpected key" in bad.stderr and not (tmp_path / "bad").exists()   # what is wrong; no run folder left
     missing = cli("train.py", *TINY, f"algo.init_policy={tmp_path / 'nope.pt'}", "hydra.run.dir=missing")
     assert missing.returncode != 0 and "checkpoint not found" in missing.stderr
+
+    # resume and evaluate never read it again: the IHD checkpoint may be gone by then
+    fe = cli("train.py", *TINY, "algo.iterations=1", f"algo.init_policy={ckpt}", "hydra.run.dir=fe")
+    assert fe.returncode == 0, fe.stderr
+    ckpt.rename(tmp_path / "moved.pt")
+    again = cli("train.py", f"resume={tmp_path / 'fe' / 'checkpoint.pt'}", "algo.iterations=2", "hydra.run.dir=fe2")
+    assert again.returncode == 0, again.stderr
+    ev = cli("evaluate.py", f"checkpoint={tmp_path / 'fe2' / 'checkpoint.pt'}", "num_rollouts=4", "hydra.run.dir=ev")
+    assert ev.returncode == 0, ev.stderr

@@ -92,6 +92,8 @@ class Trainer:
         self.wall_time_s = 0.0      # training time before this process (resume)
         self.overrides: list[str] = []
         self.resumed_from: str | None = None   # the checkpoint this run continues, if any
+        self.restored = False       # a state was loaded (resume, evaluate): fit() does not start fresh
+        self.started_fresh = False  # start_fresh() has run (train.py calls it before saying the run dir)
         self.rank, self.world_size = distributed.world()
         #: where parameters, critics and gradients live; simulation and sampling stay on the CPU
         self.device = check_device(str(cfg.get("device", "cpu")), cfg.algo.name, self.cpu_only,
@@ -112,6 +114,11 @@ class Trainer:
 
     def evaluate(self, eval_cfg: DictConfig, out_dir: str) -> dict[str, Any]:
         raise NotImplementedError(f"{type(self).__name__} has no evaluate()")
+
+    def start_fresh(self) -> None:
+        """Called by fit() before the first iteration of a run that restored no state: settings that
+        only a new run reads (``algo.init_policy``), so that a resumed or evaluated run never
+        needs them (the file they name may be gone by then)."""
 
     def parameters(self) -> list[torch.Tensor]:
         """Parameters checked for NaN after every step."""
@@ -151,12 +158,10 @@ class Trainer:
             self.load_state_dict(ckpt["state"])
         except (KeyError, RuntimeError, ValueError, TypeError, IndexError, AttributeError) as e:
             # a state written by another trainer or config, or edited: say so in one line
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0].strip()
-            if isinstance(e, RuntimeError) and "size mismatch" in str(e):
-                first = next(ln.strip() for ln in str(e).splitlines() if "size mismatch" in ln)
-            detail = f"{type(e).__name__}: {first}"
+            detail = f"{type(e).__name__}: {load_error_line(e)}"
             raise StateMismatchError(f"the checkpoint's state does not fit the trainer built from its own config "
                                      f"({detail}); it is damaged or was edited", detail) from None
+        self.restored = True
         self.iteration = int(ckpt["iteration"])
         self.samples = int(ckpt["samples"])
         self.wall_time_s = float(ckpt["wall_time_s"])
@@ -184,6 +189,9 @@ class Trainer:
         if self.resumed_from:
             logger.continue_from(os.path.dirname(os.path.abspath(self.resumed_from)))
         self._t0 = time.perf_counter()
+        if not self.restored and self.iteration == 0 and not self.started_fresh:
+            self.start_fresh()
+            self.started_fresh = True
         try:
             for c in callbacks:
                 c.on_train_start(self)
@@ -282,3 +290,11 @@ def report(trainer: Trainer, metrics: dict[str, Any]) -> None:
     say(f"tensorboard: tensorboard --logdir {os.path.join(d, 'tensorboard')}")
     say(f"checkpoint:  {trainer.checkpoint_path}")
     say(f"metrics:     {os.path.join(d, 'metrics.json')}")
+
+
+def load_error_line(e: Exception) -> str:
+    """The line of a ``load_state_dict`` error that says what is wrong (its first line only says
+    'Error(s) in loading state_dict for …'): the size mismatch, else the first non-empty line."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    return next((ln for ln in lines if "size mismatch" in ln or "Missing key" in ln or "Unexpected key" in ln),
+                lines[0] if lines else type(e).__name__)

@@ -43,7 +43,7 @@ from ..rollouts.candidates import CandidateTrajectories, sample_candidate_trajec
 from ..rollouts.certificate import candidate_path_costs, optimum_estimate
 from ..seeding import generator
 from .actor_critic import TruncationWarning, tilted_policy_step
-from .base import Trainer, relative_gap
+from .base import Trainer, load_error_line, relative_gap
 
 
 def resolve_candidate_defaults(a, m: int) -> None:
@@ -101,8 +101,6 @@ class CandidateActorCriticTrainer(Trainer):
                           if hasattr(self.problem, "discretise") else None)
         torch.manual_seed(cfg.seed)                               # network initialisations
         self.policy = build_continuous_policy(cfg.policy, self.problem)
-        if a.get("init_policy"):
-            self.load_initial_policy(str(a.init_policy))
         self.params = list(self.policy.parameters())
         self.critic = build_continuous_critic(cfg.critic, self.problem, f, cfg.seed)
         # float32 networks (f_θ, the TD critic); the softmax, KL, returns and Theorem 8's
@@ -182,22 +180,32 @@ class CandidateActorCriticTrainer(Trainer):
             self.truncation.update(info["exit_fraction"])
         return info
 
-    def load_initial_policy(self, path: str) -> None:
+    def start_fresh(self) -> None:
         """f_θ from another run's checkpoint (``algo.init_policy``): a start that already acts, e.g.
         an IHD policy for first exit, whose rare exits under P0 leave the FE gradient almost no
-        signal (docs/mujoco_lmdp.md). A resumed run's own checkpoint overrides it."""
+        signal (docs/mujoco_lmdp.md). Copied into the built network (its dtype and device); read
+        only by a new run, so resuming or evaluating never needs the file again."""
+        if not self.cfg.algo.get("init_policy"):
+            return
+        path = str(self.cfg.algo.init_policy)
         ckpt = load_checkpoint(path)
         state = ckpt.get("state") if isinstance(ckpt.get("state"), dict) else None
         weights = None if state is None else state.get("policy")
         if not isinstance(weights, dict):
             raise ConfigError(f"algo.init_policy={path}: the checkpoint holds no tilted policy "
                               "(it was written by another trainer)")
+        # a float network of another precision is copied (algo.network_dtype may differ); a bool or
+        # integer tensor would be cast silently, a non-finite one never written by a trainer
+        bad = next((k for k, v in weights.items() if not isinstance(v, torch.Tensor) or not v.is_floating_point()
+                    or not bool(torch.isfinite(v).all())), None)
+        if bad is not None:
+            raise ConfigError(f"algo.init_policy={path}: damaged checkpoint (policy/{bad} is not a finite "
+                              "float tensor)")
         try:
             self.policy.load_state_dict(weights)
         except (RuntimeError, KeyError, TypeError) as e:
-            first = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), type(e).__name__)
             raise ConfigError(f"algo.init_policy={path}: its policy does not fit this run's policy config "
-                              f"({first}); use the same policy.* settings") from None
+                              f"({load_error_line(e)}); use the same policy.* settings") from None
 
     def trust_region(self, iteration: int) -> float | None:
         """The step's KL bound: ``max_kl`` shrinking to ``max_kl_final`` along a cosine."""
