@@ -10,10 +10,18 @@ from scipy.stats import norm
 
 from nmdp_torch.exact.evaluation import NumericalError
 from nmdp_torch.exact import lmdp as exact_lmdp
-from nmdp_torch.exact.balance import balance_rate, gaussian_lmdp_rate, scalar_rate
+from nmdp_torch.errors import UserError
+from nmdp_torch.exact.balance import balance_rate, gaussian_lmdp_rate
 from nmdp_torch.problems import lmdp_tasks
 from nmdp_torch.problems.mujoco_nmdp import load_mjcf
 from nmdp_torch.problems.tabular import make_problem
+
+
+def scalar_rate(a: float, Qs: float, w: float) -> float:
+    """Closed form for x' = a x + ε, ε ~ N(0, w), q = ½ Qs x²: P solves w P² + (1 − Qs w − a²) P − Qs = 0."""
+    b = 1 - Qs * w - a * a
+    P = (-b + math.sqrt(b * b + 4 * w * Qs)) / (2 * w)
+    return 0.5 * math.log1p(w * P)
 
 
 def grid_lmdp_rate(a: float, Qs: float, w: float, L: float = 6.0, n: int = 1201) -> float:
@@ -87,3 +95,16 @@ def _state(qpos):
     import torch
     return torch.tensor([qpos], dtype=torch.float64), torch.zeros(1, len(qpos), dtype=torch.float64)
 
+
+
+def test_a_point_that_is_not_an_equilibrium_or_a_state_beyond_qpos_qvel_is_refused(tmp_path):
+    # made-up inputs: the pole held sideways (gravity pulls it at once), and a model whose actuator
+    # has an activation state (the linearisation's state would not be (qpos, qvel))
+    with pytest.raises(UserError, match="not an equilibrium"):
+        balance_rate(load_mjcf("cartpole"), lmdp_tasks.cartpole_q, [0.0, math.pi / 2], 1.5)
+    xml = tmp_path / "act.xml"
+    xml.write_text('<mujoco><worldbody><body><joint name="j" type="hinge" axis="0 1 0"/>'
+                   '<geom type="capsule" fromto="0 0 0 0 0 -1" size=".05"/></body></worldbody>'
+                   '<actuator><general joint="j" dyntype="filter" dynprm="0.1"/></actuator></mujoco>')
+    with pytest.raises(UserError, match="activations"):
+        balance_rate(load_mjcf(str(xml)), lambda q, v: (q ** 2).sum(-1), [0.0], 1.0)

@@ -41,14 +41,19 @@ def linearise(model, qpos, qvel=None, eps: float = 1e-6) -> tuple[np.ndarray, np
     """A (2nv, 2nv), B (2nv, m): one mj_step at (qpos, qvel) under zero control, linearised by
     MuJoCo's centred finite differences (``mjd_transitionFD``). Needs hinge/slide joints only
     (nq = nv), so that the state's tangent space is (qpos, qvel)."""
-    if model.nq != model.nv:
-        raise UserError("balance rate: the model has ball or free joints (nq != nv); linearise needs hinge/slide joints")
+    if model.nq != model.nv or model.na:
+        raise UserError("balance rate: the state must be (qpos, qvel) alone: the model has ball or free joints "
+                        "(nq != nv) or actuator activations (na > 0)")
     d = mujoco.MjData(model)
     d.qpos[:] = np.asarray(qpos, dtype=np.float64)
     d.qvel[:] = 0.0 if qvel is None else np.asarray(qvel, dtype=np.float64)
     d.ctrl[:] = 0.0
     mujoco.mj_forward(model, d)
-    nx = 2 * model.nv + model.na
+    if qvel is None and np.abs(d.qacc).max() > 1e-6 * max(1.0, float(np.abs(model.opt.gravity).max())):
+        # a rate of staying at a point the dynamics leave at once means nothing
+        raise UserError(f"balance rate: qpos={list(np.round(d.qpos, 6))} is not an equilibrium under zero command "
+                        f"(|qacc| = {np.abs(d.qacc).max():.3g})")
+    nx = 2 * model.nv
     A, B = np.zeros((nx, nx)), np.zeros((nx, model.nu))
     mujoco.mjd_transitionFD(model, d, eps, True, A, B, None, None)
     return A, B
@@ -68,13 +73,14 @@ def gaussian_lmdp_rate(A: np.ndarray, B: np.ndarray, Q: np.ndarray, W: np.ndarra
         raise NumericalError(f"balance rate: the Riccati equation has no stabilising solution ({e}); "
                              "the equilibrium cannot be held through these actuators") from None
     G = B.T @ P @ B
-    resid = Q + A.T @ (P - P @ B @ np.linalg.solve(np.linalg.inv(W) + G, B.T @ P)) @ A - P
+    gain = np.linalg.solve(np.linalg.inv(W) + G, B.T @ P)          # (W⁻¹ + BᵀPB)⁻¹ BᵀP
+    resid = Q + A.T @ (P - P @ B @ gain) @ A - P
     residual = float(np.abs(resid).max() / max(1.0, np.abs(P).max()))
-    closed = A - B @ np.linalg.solve(np.linalg.inv(W) + G, B.T @ P @ A)
-    if not (np.isfinite(P).all() and residual < 1e-8 and np.abs(np.linalg.eigvals(closed)).max() < 1):
-        raise NumericalError(f"balance rate: the Riccati solution fails its check (residual {residual:.2e}, "
-                             f"closed-loop spectral radius {np.abs(np.linalg.eigvals(closed)).max():.6f})")
+    radius = float(np.abs(np.linalg.eigvals(A - B @ gain @ A)).max())     # the optimal tilt's closed loop
     sign, logdet = np.linalg.slogdet(np.eye(B.shape[1]) + W @ G)
+    if not (np.isfinite(P).all() and residual < 1e-8 and radius < 1 and sign > 0):
+        raise NumericalError(f"balance rate: the Riccati solution fails its check (residual {residual:.2e}, "
+                             f"closed-loop spectral radius {radius:.6f})")
     lam = np.abs(np.linalg.eigvals(A))
     floor = float(np.log(lam[lam > 1]).sum())
     return BalanceRate(rho=float(q_bar) + 0.5 * float(logdet), kl_floor=floor, q_bar=float(q_bar), P=P,
@@ -112,9 +118,3 @@ def balance_rate(model, q, qpos, sigma0, dt: float | None = None) -> BalanceRate
     q_bar, Q = state_cost_hessian(q, qpos, model.nv)
     return gaussian_lmdp_rate(A, B, Q, np.diag(s ** 2 / dt), q_bar)
 
-
-def scalar_rate(a: float, Qs: float, w: float) -> float:
-    """Closed form for x' = a x + ε, ε ~ N(0, w), q = ½ Qs x²: P solves w P² + (1 − Qs w − a²) P − Qs = 0."""
-    b = 1 - Qs * w - a * a
-    P = (-b + math.sqrt(b * b + 4 * w * Qs)) / (2 * w)
-    return 0.5 * math.log1p(w * P)
